@@ -1,0 +1,69 @@
+# The cell, in ROS 2 params YAML (the project's one config format).
+# `/**` holds what every node shares; each node's own section follows. Frames per REP 103: metres, radians,
+# `world` at the table-top centre, z up.
+/**:
+  ros__parameters:
+    cell:
+      seed: 7
+      table:
+        size: [1.2, 0.8, 0.05]          # x, y, thickness; top surface at z = 0
+      arms:
+        names: [left_arm, right_arm]
+        left_arm:
+          base_xyz: [-0.55, 0.0, 0.0]
+          base_rpy: [0.0, 0.0, 0.0]       # faces +x, across the table
+          home: [0.0, -0.6, -0.6, 0.0, 1.2, 0.0]
+        right_arm:
+          base_xyz: [0.55, 0.0, 0.0]
+          base_rpy: [0.0, 0.0, 3.141592653589793]
+          home: [0.0, -0.6, -0.6, 0.0, 1.2, 0.0]
+        tool_offset: 0.172                # tool point past the gripper base
+      camera:
+        width: 640
+        height: 480
+        fx: 615.0                          # RealSense D435 colour at 640x480
+        fy: 615.0
+        cx: 320.0
+        cy: 240.0
+        near: 0.1
+        far: 3.0
+        eye: [0.0, -0.75, 1.05]
+        target: [0.0, 0.0, 0.0]
+        up: [0.0, 0.0, 1.0]
+        rate_hz: 2.0
+        depth_noise: true
+      parts:
+        mass: 0.3
+        lateral_friction: 0.8
+      limits:
+        # xArm6 (xarm_ros2 joint limits): rad, rad/s, rad/s^2, rad/s^3
+        lower: [-6.283185307, -2.059, -3.927, -6.283185307, -1.69297, -6.283185307]
+        upper: [6.283185307, 2.0944, 0.19198, 6.283185307, 3.141592654, 6.283185307]
+        velocity: [3.14, 3.14, 3.14, 3.14, 3.14, 3.14]
+        acceleration: [10.0, 10.0, 10.0, 10.0, 10.0, 10.0]
+        jerk: [100.0, 100.0, 100.0, 100.0, 100.0, 100.0]
+        gripper_open: 0.0
+        gripper_closed: 0.85
+
+cell_sim:
+  ros__parameters:
+    gui: false
+    physics_hz: 240.0
+    real_time: true
+    state_rate_hz: 60.0
+
+left_arm_driver:
+  ros__parameters:
+    arm: left_arm
+    backend: sim                          # sim | xarm
+    control_hz: 100.0
+    state_hz: 60.0
+    xarm_ip: 192.168.1.200
+
+right_arm_driver:
+  ros__parameters:
+    arm: right_arm
+    backend: sim
+    control_hz: 100.0
+    state_hz: 60.0
+    xarm_ip: 192.168.1.201

@@ -1,0 +1,244 @@
+"""The node framework: JSON-in-String topics and JSON services validated against msg_schemas/, one error format,
+QoS presets, and a multi-threaded executor with a reentrant callback group.
+
+The JSON service rides on diagnostic_msgs/srv/AddDiagnostics (request `load_namespace` = JSON, response
+`success` + `message` = JSON), the one standard type with a string each way; `JSON_SRV` is the one place to change.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+import traceback
+from typing import Any, Callable
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.srv import AddDiagnostics
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from m2s_ros.core.cell_config import CellConfig, default_config_path, load_params
+from m2s_ros.core.schemas import SchemaError, parse_json, validate
+
+JSON_SRV = AddDiagnostics
+
+QOS_DEFAULT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+QOS_LATCHED = QoSProfile(
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+QOS_SENSOR = QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+
+
+class JsonServiceError(Exception):
+    """A clean, reportable failure: becomes {"ok": false, "error": {"code", "message"}}."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+    def to_json(self) -> dict[str, Any]:
+        return error_reply(self.code, self.message)
+
+
+def error_reply(code: str, message: str) -> dict[str, Any]:
+    return {"ok": False, "error": {"code": code, "message": message}}
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def dumps(payload: Any) -> str:
+    """JSON text of a payload; numpy arrays and scalars allowed; NaN refused (not valid JSON)."""
+    return json.dumps(payload, default=_json_default, allow_nan=False)
+
+
+class JsonPublisher:
+    """Publishes dicts as std_msgs/String after schema validation (the schema field is filled in)."""
+
+    def __init__(self, node: Node, topic: str, schema: str, qos: QoSProfile):
+        self._pub = node.create_publisher(String, topic, qos)
+        self._schema = schema
+        self.topic = topic
+
+    def publish(self, payload: dict[str, Any]) -> None:
+        payload = {"schema": self._schema, **payload}
+        validate(json.loads(dumps(payload)), self._schema)
+        self._pub.publish(String(data=dumps(payload)))
+
+
+class JsonClient:
+    """Blocking JSON service client; safe inside callbacks of a node spun by a multi-threaded executor."""
+
+    def __init__(self, node: Node, name: str, cb_group: ReentrantCallbackGroup):
+        self._client = node.create_client(JSON_SRV, name, callback_group=cb_group)
+        self.name = name
+
+    def call(self, payload: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
+        if not self._client.wait_for_service(timeout_sec=min(timeout, 5.0)):
+            raise JsonServiceError("unavailable", f"service {self.name} is not available")
+        req = JSON_SRV.Request()
+        req.load_namespace = dumps(payload)
+        done = threading.Event()
+        future = self._client.call_async(req)
+        future.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            self._client.remove_pending_request(future)
+            raise JsonServiceError("timeout", f"{self.name} did not answer within {timeout:.1f} s")
+        res = future.result()
+        if res is None:
+            raise JsonServiceError("no_response", f"{self.name} returned no response")
+        try:
+            data = json.loads(res.message)
+        except json.JSONDecodeError as e:
+            raise JsonServiceError("bad_response", f"{self.name} answered malformed JSON: {e}") from e
+        if not data.get("ok", res.success):
+            err = data.get("error", {})
+            raise JsonServiceError(err.get("code", "error"), err.get("message", res.message))
+        return data
+
+
+class M2SNode(Node):
+    """Base class of every m2s_ros node: config, JSON I/O helpers, /<node>/health."""
+
+    def __init__(self, node_name: str, **kwargs: Any):
+        super().__init__(node_name, automatically_declare_parameters_from_overrides=True, **kwargs)
+        self.cb_group = ReentrantCallbackGroup()
+        if not self.has_parameter("config_file"):
+            self.declare_parameter("config_file", str(default_config_path()))
+        config_file = self.get_parameter("config_file").value or str(default_config_path())
+        self.params: dict[str, Any] = load_params(config_file, self.get_name())
+        self._overlay_ros_parameters()
+        self.cell = CellConfig.from_params(self.params)
+        self.create_service(Trigger, f"/{self.get_name()}/health", self._on_health, callback_group=self.cb_group)
+
+    # -- parameters -----------------------------------------------------------------------------------------
+    def _overlay_ros_parameters(self) -> None:
+        """Command-line `-p name:=value` overrides win over the file (dotted names = nested keys)."""
+        for name, param in self._parameters.items():
+            if name in ("config_file", "use_sim_time") or param.value is None:
+                continue
+            d = self.params
+            keys = name.split(".")
+            for k in keys[:-1]:
+                d = d.setdefault(k, {})
+            d[keys[-1]] = param.value
+
+    def param(self, name: str, default: Any = None) -> Any:
+        """A node parameter (top-level key of its params section), or `default`."""
+        if self.has_parameter(name) and self.get_parameter(name).value is not None:
+            return self.get_parameter(name).value
+        return self.params.get(name, default)
+
+    def _on_health(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        ok, msg = self.health()
+        res.success, res.message = ok, msg
+        return res
+
+    def health(self) -> tuple[bool, str]:
+        """Override to report readiness; the orchestrator waits for success."""
+        return True, "ready"
+
+    # -- JSON I/O -------------------------------------------------------------------------------------------
+    def json_publisher(self, topic: str, schema: str, latched: bool = False) -> JsonPublisher:
+        return JsonPublisher(self, topic, schema, QOS_LATCHED if latched else QOS_DEFAULT)
+
+    def json_subscription(
+        self, topic: str, schema: str, callback: Callable[[dict[str, Any]], None], latched: bool = False
+    ) -> Any:
+        def on_msg(msg: String) -> None:
+            try:
+                payload = parse_json(msg.data, schema)
+            except SchemaError as e:
+                self.get_logger().warning(f"dropped invalid message on {topic}: {e}")
+                return
+            try:
+                callback(payload)
+            except Exception:  # noqa: BLE001 - a bad message must never kill the node
+                self.get_logger().error(f"callback for {topic} failed:\n{traceback.format_exc()}")
+
+        qos = QOS_LATCHED if latched else QOS_DEFAULT
+        return self.create_subscription(String, topic, on_msg, qos, callback_group=self.cb_group)
+
+    def json_service(
+        self,
+        name: str,
+        request_schema: str,
+        handler: Callable[[dict[str, Any]], dict[str, Any] | None],
+        response_schema: str | None = None,
+    ) -> Any:
+        """A JSON service: the request is validated, the handler's dict is the reply (ok: true added)."""
+
+        def on_call(request: Any, response: Any) -> Any:
+            t0 = time.monotonic()
+            try:
+                payload = parse_json(request.load_namespace, request_schema)
+                result = handler(payload) or {}
+                result = {"ok": True, **result}
+                if response_schema:
+                    validate(json.loads(dumps(result)), response_schema)
+            except SchemaError as e:
+                self.get_logger().warning(f"{name}: refused request: {e}")
+                result = error_reply("bad_request", str(e))
+            except JsonServiceError as e:
+                self.get_logger().warning(f"{name}: {e}")
+                result = e.to_json()
+            except Exception as e:  # noqa: BLE001 - answer, log, keep running
+                self.get_logger().error(f"{name} failed:\n{traceback.format_exc()}")
+                result = error_reply("internal", f"{type(e).__name__}: {e}")
+            try:
+                response.message = dumps(result)
+            except (TypeError, ValueError) as e:
+                result = error_reply("internal", f"reply is not JSON serialisable: {e}")
+                response.message = dumps(result)
+            response.success = bool(result.get("ok", False))
+            self.get_logger().debug(f"{name} answered in {1e3 * (time.monotonic() - t0):.1f} ms")
+            return response
+
+        return self.create_service(JSON_SRV, name, on_call, callback_group=self.cb_group)
+
+    def json_client(self, name: str) -> JsonClient:
+        return JsonClient(self, name, self.cb_group)
+
+    def close(self) -> None:
+        """Override to release resources (called once on shutdown, before destroy_node)."""
+
+
+def run_node(node_class: type[M2SNode], args: list[str] | None = None, num_threads: int = 4, **kwargs: Any) -> int:
+    """The body of every node's main(): spin on a multi-threaded executor until Ctrl-C / SIGTERM."""
+    rclpy.init(args=args)
+    node: M2SNode | None = None
+    rc = 0
+    try:
+        node = node_class(**kwargs)
+        executor = MultiThreadedExecutor(num_threads=num_threads)
+        executor.add_node(node)
+        node.get_logger().info("up")
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # noqa: BLE001 - a node that cannot start says why, then exits non-zero
+        traceback.print_exc()
+        rc = 1
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            finally:
+                node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return rc

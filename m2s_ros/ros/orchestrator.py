@@ -1,0 +1,260 @@
+"""Starts every node as its own process, waits for each to answer, restarts the dead, stops all in reverse.
+
+ROS launch is not on PyPI, so this small supervisor stands in for it. Readiness is each node's
+`/<node>/health` Trigger, asked from a private rclpy context in the cell's domain.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
+
+from m2s_ros.core.cell_config import REPO_ROOT, default_config_path
+
+log = logging.getLogger("m2s_ros.orchestrator")
+
+# node name -> module that runs it; order = start order (stop is the reverse)
+NODE_MODULES: dict[str, str] = {
+    "cell_sim": "m2s_ros.nodes.cell_sim",
+    "left_arm_driver": "m2s_ros.nodes.arm_driver",
+    "right_arm_driver": "m2s_ros.nodes.arm_driver",
+    "scene_perception": "m2s_ros.nodes.scene_perception",
+    "manual_planner": "m2s_ros.nodes.manual_planner",
+    "pose_estimator": "m2s_ros.nodes.pose_estimator",
+    "motion_planner": "m2s_ros.nodes.motion_planner",
+    "assembly_executive": "m2s_ros.nodes.assembly_executive",
+}
+DEFAULT_NODES = list(NODE_MODULES)
+
+
+class NodeStartError(RuntimeError):
+    """A node that did not come up; the message holds its last log lines."""
+
+
+@dataclass
+class ManagedNode:
+    name: str
+    module: str
+    log_path: Path
+    extra_args: list[str] = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    next_restart: float = 0.0
+    log_file: object = None
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            with open(self.log_path, errors="replace") as f:
+                return "".join(deque(f, maxlen=n))
+        except OSError:
+            return "(no log)"
+
+
+def cell_env(domain_id: int | None, base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for the cell's processes: domain, localhost discovery unless configured otherwise."""
+    env = dict(os.environ if base is None else base)
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def new_run_dir(root: Path | None = None, prefix: str = "cell") -> Path:
+    root = root or (REPO_ROOT / "runs")
+    d = root / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+class Orchestrator:
+    """Process supervisor for a set of nodes in one ROS domain."""
+
+    def __init__(
+        self,
+        nodes: list[str] | None = None,
+        config: str | Path | None = None,
+        domain_id: int | None = None,
+        run_dir: Path | None = None,
+        max_restarts: int = 3,
+        backoff_s: float = 1.0,
+        node_args: dict[str, list[str]] | None = None,
+    ):
+        names = nodes or DEFAULT_NODES
+        unknown = [n for n in names if n not in NODE_MODULES]
+        if unknown:
+            raise ValueError(f"unknown node(s) {unknown}; known: {', '.join(NODE_MODULES)}")
+        self.config = Path(config) if config else default_config_path()
+        if not self.config.exists():
+            raise FileNotFoundError(f"config {self.config} not found")
+        self.domain_id = domain_id if domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
+        self.run_dir = run_dir or new_run_dir()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.max_restarts = max_restarts
+        self.backoff_s = backoff_s
+        node_args = node_args or {}
+        self.nodes = [
+            ManagedNode(n, NODE_MODULES[n], self.run_dir / f"{n}.log", node_args.get(n, [])) for n in names
+        ]
+        self.env = cell_env(self.domain_id)
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        self._events = open(self.run_dir / "orchestrator.jsonl", "a")
+        self._ctx: Context | None = None
+        self._probe = None
+
+    # -- events -----------------------------------------------------------------------------------------------
+    def _event(self, kind: str, **fields: object) -> None:
+        rec = {"t": time.time(), "event": kind, **fields}
+        self._events.write(json.dumps(rec) + "\n")
+        self._events.flush()
+        log.info("%s %s", kind, " ".join(f"{k}={v}" for k, v in fields.items()))
+
+    # -- processes --------------------------------------------------------------------------------------------
+    def _spawn(self, node: ManagedNode) -> None:
+        cmd = [
+            sys.executable, "-m", node.module, "--ros-args",
+            "-r", f"__node:={node.name}",
+            "--params-file", str(self.config),
+            "-p", f"config_file:={self.config}",
+            *node.extra_args,
+        ]
+        node.log_file = open(node.log_path, "a")
+        node.log_file.write(f"--- start {time.strftime('%H:%M:%S')} (restart {node.restarts}) ---\n")
+        node.log_file.flush()
+        node.proc = subprocess.Popen(
+            cmd, stdout=node.log_file, stderr=subprocess.STDOUT, env=self.env, cwd=str(REPO_ROOT),
+            start_new_session=True,  # Ctrl-C in the terminal reaches the orchestrator only; it stops nodes in order
+        )
+        self._event("spawn", node=node.name, pid=node.proc.pid)
+
+    def _probe_node(self):
+        if self._probe is None:
+            self._ctx = Context()
+            rclpy.init(context=self._ctx, domain_id=self.domain_id)
+            self._probe = rclpy.create_node("m2s_orchestrator_probe", context=self._ctx)
+            self._exec = SingleThreadedExecutor(context=self._ctx)
+            self._exec.add_node(self._probe)
+        return self._probe
+
+    def is_ready(self, name: str, timeout: float = 1.0) -> bool:
+        """True when /<name>/health answers success."""
+        node = self._probe_node()
+        client = node.create_client(Trigger, f"/{name}/health")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                return False
+            future = client.call_async(Trigger.Request())
+            self._exec.spin_until_future_complete(future, timeout_sec=timeout)
+            return bool(future.done() and future.result() is not None and future.result().success)
+        finally:
+            node.destroy_client(client)
+
+    def start(self, timeout: float = 90.0) -> None:
+        """Start all nodes, then wait until each answers; raise NodeStartError with the log tail otherwise."""
+        for n in self.nodes:
+            self._spawn(n)
+        deadline = time.monotonic() + timeout
+        pending = [n for n in self.nodes]
+        while pending:
+            for n in list(pending):
+                if not n.alive():
+                    self.stop()
+                    raise NodeStartError(f"node {n.name} exited with code {n.proc.returncode} while starting; "
+                                         f"last log lines ({n.log_path}):\n{n.tail()}")
+                if self.is_ready(n.name, timeout=0.5):
+                    pending.remove(n)
+                    self._event("ready", node=n.name, pid=n.pid)
+            if pending and time.monotonic() > deadline:
+                names = ", ".join(n.name for n in pending)
+                tails = "\n".join(f"[{n.name}]\n{n.tail()}" for n in pending)
+                self.stop()
+                raise NodeStartError(f"node(s) {names} did not answer within {timeout:.0f} s:\n{tails}")
+        (self.run_dir / "cell.json").write_text(json.dumps(
+            {"pid": os.getpid(), "domain_id": self.domain_id, "config": str(self.config),
+             "nodes": {n.name: n.pid for n in self.nodes}}, indent=2))
+
+    def supervise_once(self) -> list[str]:
+        """Restart dead nodes (bounded, exponential backoff). Returns the names restarted now."""
+        restarted = []
+        if self._stopping.is_set():
+            return restarted
+        with self._lock:
+            now = time.monotonic()
+            for n in self.nodes:
+                if n.alive() or n.proc is None:
+                    continue
+                if n.next_restart == 0.0:
+                    if n.restarts >= self.max_restarts:
+                        if n.restarts == self.max_restarts:
+                            self._event("gave_up", node=n.name, code=n.proc.returncode, restarts=n.restarts)
+                            n.restarts += 1
+                        continue
+                    delay = self.backoff_s * (2 ** n.restarts)
+                    n.next_restart = now + delay
+                    self._event("died", node=n.name, code=n.proc.returncode, restart_in_s=round(delay, 2))
+                elif now >= n.next_restart:
+                    n.restarts += 1
+                    n.next_restart = 0.0
+                    self._spawn(n)
+                    self._event("restarted", node=n.name, pid=n.pid, restarts=n.restarts)
+                    restarted.append(n.name)
+        return restarted
+
+    def run(self, poll_s: float = 0.2) -> None:
+        """Supervise until stop() is called (from a signal handler or another thread)."""
+        while not self._stopping.wait(poll_s):
+            self.supervise_once()
+
+    def stop(self, grace_s: float = 4.0) -> None:
+        """Stop every node in reverse start order: SIGINT, then SIGTERM, then SIGKILL."""
+        if self._stopping.is_set() and all(not n.alive() for n in self.nodes):
+            return
+        self._stopping.set()
+        with self._lock:
+            for n in reversed(self.nodes):
+                if n.alive():
+                    n.proc.send_signal(signal.SIGINT)
+                    try:
+                        n.proc.wait(timeout=grace_s)
+                    except subprocess.TimeoutExpired:
+                        n.proc.terminate()
+                        try:
+                            n.proc.wait(timeout=1.0)
+                        except subprocess.TimeoutExpired:
+                            n.proc.kill()
+                            n.proc.wait()
+                    self._event("stopped", node=n.name, code=n.proc.returncode)
+                if n.log_file:
+                    n.log_file.close()
+        if self._probe is not None:
+            self._probe.destroy_node()
+            rclpy.shutdown(context=self._ctx)
+            self._probe = None
+        self._events.close() if not self._events.closed else None
+
+    def node(self, name: str) -> ManagedNode:
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        raise KeyError(name)

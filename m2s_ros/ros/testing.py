@@ -1,0 +1,44 @@
+"""Bring up part of the cell through the real orchestrator for an integration test or a tool."""
+from __future__ import annotations
+
+import contextlib
+import threading
+from pathlib import Path
+from typing import Any, Iterator
+
+from m2s_ros.ros.client import RosClient
+from m2s_ros.ros.orchestrator import Orchestrator
+
+
+class RunningCell(RosClient):
+    """A RosClient in the cell's domain plus the orchestrator that runs it."""
+
+    def __init__(self, orchestrator: Orchestrator):
+        super().__init__(domain_id=orchestrator.domain_id, name="m2s_test_client")
+        self.orchestrator = orchestrator
+
+
+@contextlib.contextmanager
+def running_cell(
+    nodes: list[str],
+    domain_id: int,
+    config: str | Path | None = None,
+    run_dir: Path | None = None,
+    supervise: bool = True,
+    start_timeout: float = 120.0,
+    **orchestrator_kwargs: Any,
+) -> Iterator[RunningCell]:
+    """Start `nodes` in their own processes in `domain_id`, supervised; stop them all on exit."""
+    orch = Orchestrator(nodes=nodes, config=config, domain_id=domain_id, run_dir=run_dir, **orchestrator_kwargs)
+    orch.start(timeout=start_timeout)
+    supervisor = threading.Thread(target=orch.run, daemon=True) if supervise else None
+    if supervisor:
+        supervisor.start()
+    cell = RunningCell(orch)
+    try:
+        yield cell
+    finally:
+        cell.close()
+        orch.stop()
+        if supervisor:
+            supervisor.join(timeout=5.0)

@@ -1,0 +1,128 @@
+"""Framework: JSON services and topics validate payloads, answer errors in one format, never die on bad input."""
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from std_msgs.msg import String
+
+from m2s_ros.core.schemas import SchemaError, parse_json, validate
+from m2s_ros.ros.client import RosClient
+from m2s_ros.ros.framework import JsonServiceError, M2SNode, dumps
+
+DOMAIN = 30
+
+
+class _EchoNode(M2SNode):
+    def __init__(self, **kw):
+        super().__init__("echo_test", **kw)
+        self.received: list[dict] = []
+        self.json_service("/echo_test/move", "joint_trajectory", self.on_move)
+        self.json_subscription("/echo_test/in", "progress", self.received.append)
+        self.pub = self.json_publisher("/echo_test/out", "progress", latched=True)
+
+    def on_move(self, req: dict) -> dict:
+        if len(req["points"]) > 3:
+            raise JsonServiceError("too_long", "at most 3 points")
+        if req["joint_names"] == ["boom"]:
+            raise RuntimeError("handler bug")
+        return {"n": len(req["points"]), "first": np.asarray(req["points"][0]["positions"])}
+
+
+@pytest.fixture(scope="module")
+def echo():
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN)
+    node = _EchoNode(context=ctx)
+    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
+    ex.add_node(node)
+    t = threading.Thread(target=ex.spin, daemon=True)
+    t.start()
+    client = RosClient(domain_id=DOMAIN)
+    yield node, client
+    client.close()
+    ex.shutdown(timeout_sec=1.0)
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def _traj(n: int, names=("j1",)) -> dict:
+    return {"schema": "joint_trajectory", "joint_names": list(names),
+            "points": [{"positions": [0.1 * i], "time_from_start": float(i)} for i in range(n)]}
+
+
+def test_valid_request_gets_ok_reply_with_numpy_converted(echo):
+    _node, client = echo
+    rep = client.call_json("/echo_test/move", _traj(2))
+    assert rep["ok"] is True and rep["n"] == 2 and rep["first"] == [0.0]
+
+
+def test_malformed_json_is_refused_and_node_keeps_running(echo):
+    _node, client = echo
+    rep = client.call_json_raw("/echo_test/move", "{not json")
+    assert rep["ok"] is False and rep["error"]["code"] == "bad_request"
+    assert "malformed JSON" in rep["error"]["message"]
+    rep = client.call_json_raw("/echo_test/move", json.dumps({"schema": "joint_trajectory", "points": []}))
+    assert rep["error"]["code"] == "bad_request" and "joint_names" in rep["error"]["message"]
+    assert client.call_json("/echo_test/move", _traj(1))["ok"]
+
+
+def test_handler_errors_are_reported_not_fatal(echo):
+    _node, client = echo
+    with pytest.raises(JsonServiceError) as e:
+        client.call_json("/echo_test/move", _traj(5))
+    assert e.value.code == "too_long"
+    rep = client.call_json("/echo_test/move", _traj(1, names=("boom",)), check=False)
+    assert rep["error"]["code"] == "internal" and "handler bug" in rep["error"]["message"]
+    assert client.call_json("/echo_test/move", _traj(1))["ok"]
+
+
+def test_health_service_answers(echo):
+    _node, client = echo
+    assert client.call_trigger("/echo_test/health") == (True, "ready")
+
+
+def test_invalid_topic_message_is_dropped_valid_one_delivered(echo):
+    node, client = echo
+    pub = client.publisher("/echo_test/in", String)
+    deadline = time.monotonic() + 5
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pub.publish(String(data="garbage"))
+    pub.publish(String(data=json.dumps({"schema": "progress", "phase": "x"})))  # lacks message
+    pub.publish(String(data=json.dumps({"schema": "progress", "phase": "pick", "message": "ok"})))
+    deadline = time.monotonic() + 5
+    while not node.received and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [m["phase"] for m in node.received] == ["pick"]
+
+
+def test_latched_publisher_reaches_late_subscriber(echo):
+    node, client = echo
+    node.pub.publish({"phase": "done", "message": "finished"})
+    from m2s_ros.ros.framework import QOS_LATCHED
+    msg = client.wait_for_message("/echo_test/out", String, timeout=5, qos=QOS_LATCHED)
+    assert msg is not None and json.loads(msg.data)["phase"] == "done"
+
+
+def test_publisher_refuses_invalid_payload(echo):
+    node, _ = echo
+    with pytest.raises(SchemaError):
+        node.pub.publish({"phase": 3, "message": "x"})
+
+
+def test_schema_helpers():
+    validate({"position": [0, 0, 0], "orientation": [0, 0, 0, 1]} | {"schema": "progress", "phase": "a",
+             "message": "b"}, "progress")
+    with pytest.raises(SchemaError, match="unknown schema"):
+        validate({}, "no_such_schema")
+    with pytest.raises(SchemaError, match="expected 'progress'"):
+        parse_json(json.dumps({"schema": "joint_trajectory"}), "progress")
+    with pytest.raises(ValueError):
+        dumps({"x": float("nan")})
