@@ -1,0 +1,15 @@
+# The main job: a FLISAT-like four-legged stool (generated), graph from the manual's annotations (offline oracle),
+# poses from the shipped model, both arms. Select another job with the executive's `job` parameter.
+assembly_executive:
+  ros__parameters:
+    job:
+      name: stool_demo
+      item: generated:demo_stool
+      manual: render
+      planner: annotated
+      pose_source: model
+      perception: registration
+      layout_seed: 3
+      arms: [left_arm, right_arm]
+      position_tolerance: 0.03
+      angle_tolerance: 0.25

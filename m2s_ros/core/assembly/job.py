@@ -1,0 +1,70 @@
+"""A job: which furniture, which manual, which planner and pose source, which layout (a ROS 2 params YAML)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from m2s_ros.core.cell_config import REPO_ROOT
+
+PLANNERS = ("annotated", "recorded", "openai")
+POSE_SOURCES = ("model", "ground_truth", "mean_max")
+PERCEPTION = ("registration", "oracle")
+
+
+@dataclass(frozen=True)
+class Job:
+    name: str
+    item: str  # "generated:<family>:<seed>", "generated:demo_stool", an item folder, or "ikea:Category/name"
+    manual: str = "render"  # "render" (our line drawings) or a folder of step_<k>.png
+    planner: str = "annotated"
+    pose_source: str = "model"
+    perception: str = "registration"
+    layout_seed: int = 0
+    arms: tuple[str, ...] = ("left_arm", "right_arm")
+    position_tolerance: float = 0.03  # m: a placed component this close to its target is fastened (sim)
+    angle_tolerance: float = 0.25  # rad
+    checkpoint: str = ""  # pose model override ("" = the pose_estimator's default)
+    vlm: dict[str, Any] = field(default_factory=dict)
+    source: str = ""
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], source: str = "") -> "Job":
+        if "name" not in d or "item" not in d:
+            raise ValueError(f"job {source or ''} needs 'name' and 'item'")
+        job = Job(
+            name=str(d["name"]), item=str(d["item"]), manual=str(d.get("manual", "render")),
+            planner=str(d.get("planner", "annotated")), pose_source=str(d.get("pose_source", "model")),
+            perception=str(d.get("perception", "registration")), layout_seed=int(d.get("layout_seed", 0)),
+            arms=tuple(d.get("arms", ("left_arm", "right_arm"))),
+            position_tolerance=float(d.get("position_tolerance", 0.03)),
+            angle_tolerance=float(d.get("angle_tolerance", 0.25)), checkpoint=str(d.get("checkpoint", "")),
+            vlm=dict(d.get("vlm", {}) or {}), source=source,
+        )
+        for value, allowed, what in ((job.planner, PLANNERS, "planner"), (job.pose_source, POSE_SOURCES, "pose_source"),
+                                     (job.perception, PERCEPTION, "perception")):
+            if value not in allowed:
+                raise ValueError(f"job {job.name}: {what} {value!r} not one of {allowed}")
+        return job
+
+    @staticmethod
+    def load(path: str | Path) -> "Job":
+        """From a job YAML: `assembly_executive: ros__parameters: job: {...}` (or a bare `job:` mapping)."""
+        path = resolve_job_path(path)
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if "assembly_executive" in data:
+            data = data["assembly_executive"].get("ros__parameters", {})
+        if "job" not in data or not isinstance(data["job"], dict):
+            raise ValueError(f"{path}: no 'job' mapping")
+        return Job.from_dict(data["job"], source=str(path))
+
+
+def resolve_job_path(path: str | Path) -> Path:
+    """A job path as given, or relative to the repo, or a bare name under config/jobs/."""
+    p = Path(path)
+    for cand in (p, REPO_ROOT / p, REPO_ROOT / "config" / "jobs" / f"{p}.yaml", REPO_ROOT / "config" / "jobs" / p):
+        if cand.is_file():
+            return cand
+    raise FileNotFoundError(f"job file {path} not found")

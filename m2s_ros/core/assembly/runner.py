@@ -1,0 +1,282 @@
+"""The assembly job, step by step, against a `CellPort` (ROS in the executive node, in-process fakes in tests).
+
+Data flows one way: graph -> step components -> pose estimates -> world targets -> pick/place -> fasten -> verify.
+What is done is saved after every fastened step, so a restarted executive resumes and never redoes a step.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import trimesh
+
+from m2s_ros.core.assembly.alignment import ComponentEstimate, choose_base, pose_error, world_targets
+from m2s_ros.core.assembly.run_record import RunRecord
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, transform_points
+
+log = logging.getLogger(__name__)
+
+
+class StepFailure(Exception):
+    """A step that cannot go on; `reason` is a short code (no_ik, no_path, estimate_too_far, part_dropped, ...)."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+        self.message = message
+
+
+class Cancelled(Exception):
+    pass
+
+
+@dataclass
+class Body:
+    """A rigid thing on the table: one part, or a fastened subassembly. Its frame is its first member's mesh frame."""
+
+    id: str
+    parts: list[int]
+    offsets: dict[int, np.ndarray] = field(default_factory=dict)  # T_body_mesh(part)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"id": self.id, "parts": self.parts, "offsets": {str(k): pose_to_json(v) for k, v in self.offsets.items()}}
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> "Body":
+        return Body(d["id"], [int(p) for p in d["parts"]],
+                    {int(k): pose_from_json(v) for k, v in d.get("offsets", {}).items()})
+
+
+class CellPort(Protocol):
+    """What the runner needs from the cell."""
+
+    def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:
+        """World pose of each body's frame (perception, or the simulator's ground truth in oracle mode)."""
+
+    def estimate(self, step_index: int, image: Path, clouds: dict[str, np.ndarray],
+                 equivalence: list[list[str]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per component: (T_cam_canon, T_body_canon) for the step's manual image."""
+
+    def pick(self, arm: str, body: Body) -> None: ...
+
+    def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None: ...
+
+    def fasten(self, body: Body, to: Body) -> None: ...
+
+    def release(self, arm: str) -> None: ...
+
+    def snapshot(self, path: Path) -> None: ...
+
+
+@dataclass
+class StepSpec:
+    index: int  # position in the feasible order, 1-based for people
+    step_id: int
+    components: list[list[int]]  # part ids of each child
+
+
+class AssemblyRunner:
+    """Runs a graph's steps on a cell; `progress(step, total, phase, message)` is called as it goes."""
+
+    def __init__(self, *, port: CellPort, record: RunRecord, meshes: dict[int, trimesh.Trimesh],
+                 graph: dict[str, Any], manual_images: dict[int, Path], arms: list[str],
+                 pose_source: str = "model", position_tolerance: float = 0.03, angle_tolerance: float = 0.25,
+                 points_per_component: int = 1024, seed: int = 0,
+                 progress: Callable[[int, int, str, str], None] | None = None,
+                 cancel: threading.Event | None = None):
+        self.port, self.record, self.meshes, self.graph = port, record, meshes, graph
+        self.manual_images, self.arms = manual_images, arms
+        self.pose_source = pose_source
+        self.tol_pos, self.tol_ang = position_tolerance, angle_tolerance
+        self.n_points, self.seed = points_per_component, seed
+        self.progress = progress or (lambda *a: None)
+        self.cancel = cancel or threading.Event()
+        self.steps = [StepSpec(i + 1, int(s["id"]), [sorted(int(p) for p in c) for c in s["children"]])
+                      for i, s in enumerate(graph["steps"])]
+        state = record.load_state()
+        self.done: list[int] = [int(s) for s in state.get("done_steps", [])]
+        if state.get("bodies"):
+            self.bodies = {b["id"]: Body.from_json(b) for b in state["bodies"]}
+        else:
+            self.bodies = {f"p{p}": Body(f"p{p}", [p], {p: np.eye(4)}) for p in sorted(meshes)}
+        self.fixed: set[str] = set(state.get("fixed", []))
+        self.results: list[dict[str, Any]] = list(state.get("results", []))
+
+    # -- bookkeeping ------------------------------------------------------------------------------------------
+    def _save(self) -> None:
+        self.record.save_state({
+            "done_steps": self.done, "bodies": [b.to_json() for b in self.bodies.values()],
+            "fixed": sorted(self.fixed), "results": self.results,
+            "complete": len(self.done) == len(self.steps),
+        })
+
+    def _body_of(self, parts: list[int]) -> Body:
+        for b in self.bodies.values():
+            if sorted(b.parts) == sorted(parts):
+                return b
+        raise StepFailure("graph_mismatch", f"no body holds exactly parts {parts}; bodies: "
+                          f"{[b.parts for b in self.bodies.values()]}")
+
+    def _check_cancel(self) -> None:
+        if self.cancel.is_set():
+            raise Cancelled()
+
+    def body_cloud(self, body: Body) -> np.ndarray:
+        """Points sampled on the body's member meshes, in the body frame (deterministic per body)."""
+        rng_seed = self.seed + sum(body.parts) * 131 + len(body.parts)
+        per = max(64, self.n_points // len(body.parts))
+        pts = []
+        for p in body.parts:
+            mesh = self.meshes[p]
+            samples, _ = trimesh.sample.sample_surface(mesh, per, seed=rng_seed + p)
+            pts.append(transform_points(body.offsets[p], samples))
+        return np.concatenate(pts, axis=0)[: self.n_points]
+
+    def body_size(self, body: Body) -> float:
+        return float(sum(self.meshes[p].area for p in body.parts))
+
+    def choose_arm(self, body_pose: np.ndarray, target: np.ndarray) -> str:
+        """The arm on the side of the part (then of the target); one arm jobs use it for everything."""
+        if len(self.arms) == 1:
+            return self.arms[0]
+        x = body_pose[0, 3] if abs(body_pose[0, 3]) > 0.05 else target[0, 3]
+        left = [a for a in self.arms if a.startswith("left")]
+        right = [a for a in self.arms if a.startswith("right")]
+        return (left or self.arms)[0] if x < 0 else (right or self.arms)[0]
+
+    # -- targets --------------------------------------------------------------------------------------------------
+    def targets_for(self, step: StepSpec, comps: list[Body], base: Body,
+                    poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.pose_source == "ground_truth":
+            # the assembled item has every part's mesh frame in one place: the base's member frame fixes it
+            pb = base.parts[0]
+            T_world_item = poses[base.id] @ base.offsets[pb]
+            return {c.id: (poses[c.id] if c.id == base.id else T_world_item @ invert(c.offsets[c.parts[0]]))
+                    for c in comps}
+        image = self.manual_images.get(step.step_id)
+        if image is None:
+            raise StepFailure("no_manual_image", f"step {step.index} has no manual image")
+        clouds = {c.id: self.body_cloud(c) for c in comps}
+        equiv = self._component_equivalence(comps)
+        est = self.port.estimate(step.index, image, clouds, equiv)
+        missing = [c.id for c in comps if c.id not in est]
+        if missing:
+            raise StepFailure("estimate_failed", f"no pose for {missing}")
+        estimates = [ComponentEstimate(c.id, poses[c.id], est[c.id][1], est[c.id][0]) for c in comps]
+        try:
+            return world_targets(estimates, base.id)
+        except ValueError as e:
+            raise StepFailure("estimate_invalid", str(e)) from e
+
+    def _component_equivalence(self, comps: list[Body]) -> list[list[str]]:
+        groups = {tuple(g) for g in self.graph.get("equivalence", []) if len(g) > 1}
+        eq_of = {p: frozenset(g) for g in groups for p in g}
+        buckets: dict[Any, list[str]] = {}
+        for c in comps:
+            if len(c.parts) == 1 and c.parts[0] in eq_of:
+                buckets.setdefault(eq_of[c.parts[0]], []).append(c.id)
+        return [ids for ids in buckets.values() if len(ids) > 1]
+
+    def _sane_target(self, body: Body, target: np.ndarray, base_pose: np.ndarray) -> None:
+        pts = transform_points(target, np.concatenate([self.meshes[p].vertices for p in body.parts]))
+        if pts[:, 2].min() < -0.02:
+            raise StepFailure("estimate_too_far", f"{body.id}'s target would be {-pts[:, 2].min():.3f} m inside the table")
+        if np.linalg.norm(target[:3, 3] - base_pose[:3, 3]) > 3.0:
+            raise StepFailure("estimate_too_far", f"{body.id}'s target is {np.linalg.norm(target[:3, 3]):.2f} m away")
+
+    # -- the job --------------------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        total = len(self.steps)
+        self.record.event("run_start", steps_total=total, resumed_steps=len(self.done))
+        self.progress(len(self.done), total, "start", f"{len(self.done)} of {total} steps already done")
+        failed = None
+        for step in self.steps:
+            if step.step_id in self.done:
+                continue
+            t0 = time.monotonic()
+            try:
+                self._check_cancel()
+                self.run_step(step, total)
+                result = {"index": step.index, "step_id": step.step_id, "components": step.components,
+                          "status": "done", "seconds": round(time.monotonic() - t0, 1)}
+            except Cancelled:
+                self.record.event("cancelled", step=step.index)
+                self.progress(len(self.done), total, "cancelled", f"cancelled during step {step.index}")
+                failed = {"index": step.index, "status": "cancelled", "reason": "cancelled"}
+                break
+            except StepFailure as e:
+                result = {"index": step.index, "step_id": step.step_id, "components": step.components,
+                          "status": "failed", "reason": f"{e.reason}: {e.message}",
+                          "seconds": round(time.monotonic() - t0, 1)}
+                failed = result
+            snap = f"steps/step_{step.index}_cell.png"
+            try:
+                self.port.snapshot(self.record.path(snap))
+                result["snapshot"] = snap
+            except Exception as e:  # noqa: BLE001 - a missing picture must not end the run
+                log.warning("snapshot failed: %s", e)
+            img = self.manual_images.get(step.step_id)
+            if img is not None and self.record.copy_in(img, f"steps/step_{step.index}_manual.png"):
+                result["manual_image"] = f"steps/step_{step.index}_manual.png"
+            self.results = [r for r in self.results if r.get("index") != step.index] + [result]
+            self.record.event("step_end", **result)
+            self._save()
+            if failed:
+                self.progress(len(self.done), total, "failed", f"step {step.index} failed: {failed['reason']}")
+                break
+        done = len(self.done)
+        summary = {"steps_done": done, "steps_total": total, "failed": failed}
+        self.record.event("run_end", **summary)
+        self.progress(done, total, "finished" if done == total else "stopped", f"{done} of {total} steps done")
+        return summary
+
+    def run_step(self, step: StepSpec, total: int) -> None:
+        k = step.index
+        self.progress(k - 1, total, "perceive", f"step {k}: locating components {step.components}")
+        comps = [self._body_of(c) for c in step.components]
+        poses = self.port.locate(list(self.bodies.values()))
+        for c in comps:
+            if c.id not in poses:
+                raise StepFailure("not_found", f"perception did not find {c.id} (parts {c.parts})")
+        base = self.bodies[choose_base([c.id for c in comps], self.fixed, {c.id: self.body_size(c) for c in comps})]
+        self._check_cancel()
+        self.progress(k - 1, total, "estimate", f"step {k}: poses from {self.pose_source}")
+        targets = self.targets_for(step, comps, base, poses)
+        self.record.event("targets", step=k, base=base.id,
+                          targets={cid: pose_to_json(T) for cid, T in targets.items()})
+        movers = [c for c in comps if c.id != base.id]
+        for c in movers:
+            self._sane_target(c, targets[c.id], poses[base.id])
+        for c in movers:
+            self._check_cancel()
+            arm = self.choose_arm(poses[c.id], targets[c.id])
+            self.progress(k - 1, total, "pick", f"step {k}: {arm} picks {c.id}")
+            self.port.pick(arm, c)
+            self._check_cancel()
+            self.progress(k - 1, total, "place", f"step {k}: {arm} places {c.id}")
+            self.port.place(arm, c, targets[c.id])
+            now = self.port.locate([c, base])
+            if c.id not in now:
+                self.port.release(arm)
+                raise StepFailure("part_dropped", f"{c.id} was not seen after placing")
+            dp, da = pose_error(now[c.id], targets[c.id])
+            if dp > self.tol_pos or da > self.tol_ang:
+                self.port.release(arm)
+                raise StepFailure("off_target", f"{c.id} ended {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
+            self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
+            self.port.fasten(c, base)
+            self.port.release(arm)
+            # the new body keeps the base's frame; members keep where they really are relative to it
+            T_base_c = invert(now[base.id]) @ now[c.id]
+            for p in c.parts:
+                base.offsets[p] = T_base_c @ c.offsets[p]
+            base.parts = sorted(base.parts + c.parts)
+            del self.bodies[c.id]
+        self.fixed.add(base.id)
+        self.done.append(step.step_id)
+        self.progress(k, total, "verified", f"step {k} of {total} done")

@@ -1,0 +1,183 @@
+"""The assembly runner on an in-process fake cell: alignment math, failures with reasons, resume without redoing."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from m2s_ros.core.assembly.alignment import ComponentEstimate, pose_error, world_targets
+from m2s_ros.core.assembly.run_record import RunRecord
+from m2s_ros.core.assembly.runner import AssemblyRunner, StepFailure
+from m2s_ros.core.geometry import canonicalize, invert, make_pose, transform_points
+
+
+def _stool() -> dict[int, trimesh.Trimesh]:
+    """Seat (part 0) on top and three legs below it, in the assembled frame."""
+    seat = trimesh.creation.box((0.4, 0.4, 0.03))
+    seat.apply_translation((0, 0, 0.45))
+    meshes = {0: seat}
+    for i, (x, y) in enumerate([(0.15, 0.15), (-0.15, 0.15), (0.0, -0.15)], start=1):
+        leg = trimesh.creation.box((0.04, 0.04, 0.43))
+        leg.apply_translation((x, y, 0.215))
+        meshes[i] = leg
+    return meshes
+
+
+GRAPH = {"steps": [{"id": 0, "children": [[0], [1]]}, {"id": 1, "children": [[0, 1], [2]]},
+                   {"id": 2, "children": [[0, 1, 2], [3]]}], "equivalence": [[1, 2, 3]]}
+
+
+def _random_pose(rng: np.random.Generator) -> np.ndarray:
+    return make_pose(rng.uniform(-0.3, 0.3, 3) + [0, 0, 0.5], Rotation.random(random_state=rng).as_quat())
+
+
+class FakeCell:
+    """Teleports bodies; the 'estimator' is exact (ground truth seen from a random manual camera)."""
+
+    def __init__(self, meshes, seed=0, fail_pick_on=None, estimate_noise=0.0):
+        self.rng = np.random.default_rng(seed)
+        self.meshes = meshes
+        self.world = {f"p{p}": _random_pose(self.rng) for p in meshes}  # T_world_body of every body
+        self.T_cam_item = _random_pose(self.rng)
+        self.fail_pick_on = fail_pick_on
+        self.noise = estimate_noise
+        self.calls: list[str] = []
+
+    def locate(self, bodies):
+        return {b.id: self.world[b.id] for b in bodies if b.id in self.world}
+
+    def estimate(self, step_index, image, clouds, equivalence):
+        out = {}
+        for cid, cloud in clouds.items():
+            _, T_body_canon = canonicalize(cloud)
+            # assembled: body frame of component = first member's mesh frame = item frame (offsets identity here)
+            body_parts = [int(cid[1:])]
+            T_cam_body = self.T_cam_item
+            T = T_cam_body @ T_body_canon
+            if self.noise:
+                T = T.copy()
+                T[:3, 3] += self.noise
+            out[cid] = (T, T_body_canon)
+        return out
+
+    def pick(self, arm, body):
+        self.calls.append(f"pick {arm} {body.id}")
+        if body.id == self.fail_pick_on:
+            raise StepFailure("no_ik", f"no IK for a grasp of {body.id}")
+
+    def place(self, arm, body, T):
+        self.calls.append(f"place {arm} {body.id}")
+        self.world[body.id] = T.copy()
+
+    def fasten(self, body, to):
+        self.calls.append(f"fasten {body.id} {to.id}")
+        del self.world[body.id]
+
+    def release(self, arm):
+        self.calls.append(f"release {arm}")
+
+    def snapshot(self, path):
+        Path(path).write_bytes(b"")
+
+
+def _runner(tmp_path, cell, **kw):
+    images = {s["id"]: tmp_path / f"m{s['id']}.png" for s in GRAPH["steps"]}
+    for p in images.values():
+        p.write_bytes(b"png")
+    return AssemblyRunner(port=cell, record=RunRecord(tmp_path / "run"), meshes=_stool(), graph=GRAPH,
+                          manual_images=images, arms=["left_arm", "right_arm"], points_per_component=512, **kw)
+
+
+def test_alignment_recovers_world_targets_from_exact_estimates():
+    rng = np.random.default_rng(1)
+    T_world_cam = _random_pose(rng)
+    comps = []
+    truth = {}
+    for cid in ("a", "b", "c"):
+        T_world_body_target = _random_pose(rng)
+        T_body_canon = _random_pose(rng)
+        current = T_world_body_target if cid == "a" else _random_pose(rng)
+        truth[cid] = T_world_body_target
+        comps.append(ComponentEstimate(cid, current, T_body_canon, invert(T_world_cam) @ T_world_body_target @ T_body_canon))
+    targets = world_targets(comps, "a")
+    for cid in "bc":
+        dp, da = pose_error(targets[cid], truth[cid])
+        assert dp < 1e-9 and da < 1e-6
+
+
+def test_alignment_refuses_nan():
+    c = ComponentEstimate("a", np.eye(4), np.eye(4), np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="non-finite"):
+        world_targets([c], "a")
+
+
+def test_runner_assembles_with_exact_estimates_and_records(tmp_path):
+    cell = FakeCell(_stool())
+    r = _runner(tmp_path, cell)
+    summary = r.run()
+    assert summary["steps_done"] == 3 and summary["failed"] is None
+    # every leg was placed where the assembled item puts it relative to the seat
+    body = r.bodies["p0"]
+    assert body.parts == [0, 1, 2, 3]
+    for p in (1, 2, 3):
+        assert np.allclose(body.offsets[p], np.eye(4), atol=1e-6)
+    assert (tmp_path / "run" / "state.json").exists()
+    kinds = [e["event"] for e in RunRecord(tmp_path / "run").events()]
+    assert kinds[0] == "run_start" and kinds[-1] == "run_end" and kinds.count("step_end") == 3
+
+
+def test_ground_truth_pose_source_needs_no_estimator(tmp_path):
+    cell = FakeCell(_stool())
+    cell.estimate = None  # must not be called
+    summary = _runner(tmp_path, cell, pose_source="ground_truth").run()
+    assert summary["steps_done"] == 3
+
+
+def test_failure_ends_the_step_with_its_reason_and_resume_does_not_redo(tmp_path):
+    cell = FakeCell(_stool(), fail_pick_on="p2")
+    summary = _runner(tmp_path, cell).run()
+    assert summary["steps_done"] == 1
+    assert summary["failed"]["reason"].startswith("no_ik")
+    # a new runner (a restarted executive) on the same record resumes at step 2, never re-picking p1
+    cell.fail_pick_on = None
+    cell.calls.clear()
+    summary = _runner(tmp_path, cell).run()
+    assert summary["steps_done"] == 3
+    assert not any("p1" in c for c in cell.calls if c.startswith("pick"))
+
+
+def test_off_target_placement_is_not_fastened(tmp_path):
+    cell = FakeCell(_stool())
+    original_place = cell.place
+
+    def sloppy_place(arm, body, T):
+        T = T.copy()
+        T[2, 3] += 0.1  # 10 cm off
+        original_place(arm, body, T)
+
+    cell.place = sloppy_place
+    summary = _runner(tmp_path, cell).run()
+    assert summary["steps_done"] == 0 and summary["failed"]["reason"].startswith("off_target")
+    assert not any(c.startswith("fasten") for c in cell.calls)
+
+
+def test_target_inside_the_table_is_refused(tmp_path):
+    cell = FakeCell(_stool())
+    cell.T_cam_item = cell.T_cam_item.copy()
+    # seat placed low: legs' targets below it would go through the table
+    cell.world["p0"] = make_pose((0, 0, -0.3))
+    summary = _runner(tmp_path, cell).run()
+    assert summary["failed"]["reason"].startswith("estimate_too_far")
+
+
+def test_cancel_stops_before_the_next_phase(tmp_path):
+    cell = FakeCell(_stool())
+    cancel = threading.Event()
+    cancel.set()
+    summary = _runner(tmp_path, cell, cancel=cancel).run()
+    assert summary["steps_done"] == 0 and summary["failed"]["status"] == "cancelled"
+    assert not cell.calls
