@@ -123,8 +123,7 @@ class ArmKinematics:
             if np.linalg.norm(err[:3]) < pos_tol and np.linalg.norm(err[3:]) < rot_tol:
                 return q[self.arm_q_idx].copy()
             J = pin.computeFrameJacobian(m, d, q, self.tool_frame, pin.ReferenceFrame.LOCAL)[:, self.arm_v_idx]
-            Jl = pin.Jlog6(oMt.actInv(T_target))
-            J = -Jl @ J
+            J = -pin.Jlog6(oMt.actInv(T_target).inverse()) @ J
             dq = -J.T @ np.linalg.solve(J @ J.T + damp * np.eye(6), err)
             step = np.linalg.norm(dq)
             if step > 0.5:  # keep steps small so the linearisation holds far from the target
@@ -132,6 +131,10 @@ class ArmKinematics:
             qa = np.clip(q[self.arm_q_idx] + dq, self.lower, self.upper)
             q[self.arm_q_idx] = qa
         return None
+
+    def solve_local(self, T_world_tool: np.ndarray, q_seed: Sequence[float], max_iter: int = 60) -> np.ndarray | None:
+        """IK from one seed only (for following a path: stays on the seed's branch), None if it does not converge."""
+        return self._solve(pin.SE3(np.asarray(T_world_tool, float)), np.asarray(q_seed, float), max_iter, 1e-4, 1e-3)
 
     def nearest_equivalent(self, q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
         """q with the wrapping joints shifted by multiples of 2 pi towards q_ref, staying within limits."""

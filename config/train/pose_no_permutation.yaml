@@ -1,0 +1,36 @@
+# Ablation no_permutation of the per-step pose estimator: pose_ours.yaml's data and settings, a shorter budget (docs/pose_model.md):
+# 128x128 grey drawings, 512 points per component, a light PointNet++ (64x16 / 16x16 groups), batch 16.
+# Train: m2s-train --config config/train/pose_no_permutation.yaml   (or python -m m2s_ros.core.model.train --config ...)
+name: no_permutation
+seed: 0
+data:
+  root: data/pose_v1          # m2s-dataset generate ... --out data/pose_v1 (train/ and test/ split by item)
+  split: train
+  val_items_fraction: 0.05    # whole training items held out for the validation log (never the test split)
+  max_val_samples: 256
+model:
+  variant: no_permutation
+  image_size: 128
+  n_points: 512
+  width_mult: 1.0
+  aspp_channels: 128
+  d_model: 256
+  n_layers: 3
+  n_heads: 8
+loss: {rot: 1.0, trans: 1.0, chamfer: 1.0, point_mse: 20.0, equiv: 0.1, permute: false}
+train:
+  batch_size: 16
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+  warmup_steps: 150
+  time_budget_min: 10         # wall-clock budget on the 2-core CPU; max_steps is fixed from the measured step time
+  max_steps: null
+  grad_clip: 1.0
+  log_every: 20
+  val_every: 500
+  checkpoint_every: 250
+  threads: 1                  # measured: 2 threads on 2 shared cores stall (3-30 s per step vs 1.2 s)
+out:
+  dir: runs/train/no_permutation
+  export: m2s_ros/assets/models/pose_no_permutation.pt
+  export_fp16: true

@@ -1,0 +1,257 @@
+"""The driver's control loop (ROS-free): validates trajectories, tracks them jerk-limited at the control rate through
+any `ArmDriverBackend`, stops within one cycle, and keeps tracking-error and loop-period statistics."""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from m2s_ros.core.cell_config import Limits
+from m2s_ros.core.drivers.base import ArmDriverBackend, DriverState, ErrorCode, JointReading
+from m2s_ros.core.drivers.tracking import JerkLimitedTracker
+from m2s_ros.core.drivers.trajectory_validation import Trajectory, TrajectoryRejected, sample, validate_trajectory
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ExecutionResult:
+    ok: bool
+    final_error: float  # max |q - goal| over joints when done, rad
+    max_tracking_error: float  # max over the run of |q_measured - q_reference|, rad
+    duration: float  # wall seconds from start to done
+    stopped: bool = False
+    message: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"final_error": self.final_error, "max_tracking_error": self.max_tracking_error,
+                "duration": self.duration, "stopped": self.stopped, "message": self.message}
+
+
+@dataclass
+class _Job:
+    traj: Trajectory
+    start_q: np.ndarray
+    done: threading.Event = field(default_factory=threading.Event)
+    t0: float = 0.0
+    max_err: float = 0.0
+    settle_since: float | None = None
+    result: ExecutionResult | None = None
+
+
+class ArmController:
+    """Owns the backend; one thread runs the loop at `control_hz`."""
+
+    def __init__(
+        self,
+        backend: ArmDriverBackend,
+        limits: Limits,
+        control_hz: float = 100.0,
+        goal_tolerance: float = 0.01,
+        settle_timeout: float = 2.0,
+        start_tolerance: float = 0.05,
+    ):
+        self.backend = backend
+        self.limits = limits
+        self.dt = 1.0 / float(control_hz)
+        self.goal_tolerance = goal_tolerance
+        self.settle_timeout = settle_timeout
+        self.start_tolerance = start_tolerance
+        self.tracker = JerkLimitedTracker(limits, self.dt)
+        self._lock = threading.Lock()
+        self._job: _Job | None = None
+        self._stop_req = threading.Event()
+        self._stop_ack = threading.Event()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self.periods: collections.deque[float] = collections.deque(maxlen=2000)
+        self.last_reading: JointReading | None = None
+        self.state = DriverState.DISCONNECTED
+        self.error = ErrorCode.OK
+        self.message = ""
+        self.last_result: ExecutionResult | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------------------------
+    def start(self, wait_state_s: float = 10.0) -> None:
+        self.backend.connect()
+        t_end = time.monotonic() + wait_state_s
+        while (r := self.backend.read_state()) is None and time.monotonic() < t_end:
+            time.sleep(0.01)
+        if r is not None:
+            self.last_reading = r
+            self.tracker.reset(r.positions)
+            self.state = DriverState.IDLE
+        else:
+            self._set_error(ErrorCode.NO_STATE, "no state from the arm yet")
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="arm_control", daemon=True)
+        self._thread.start()
+
+    def shutdown(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._finish(False, "driver shut down", stopped=True)
+        try:
+            self.backend.disconnect()
+        finally:
+            self.state = DriverState.DISCONNECTED
+
+    def _set_error(self, code: ErrorCode, message: str) -> None:
+        self.state, self.error, self.message = DriverState.ERROR, code, message
+        log.error("%s: %s", code.value, message)
+
+    # -- commands -------------------------------------------------------------------------------------------
+    def busy(self) -> bool:
+        return self._job is not None
+
+    def submit(self, traj: Trajectory) -> _Job:
+        """Validate against the present state and start; raises TrajectoryRejected (nothing moves)."""
+        reading = self.backend.read_state()
+        if reading is None:
+            raise TrajectoryRejected("no_state", "no joint state from the arm: cannot check continuity")
+        checked = validate_trajectory(traj, self.backend.joint_names, self.limits, reading.positions,
+                                      self.start_tolerance)
+        with self._lock:
+            if self._job is not None:
+                raise TrajectoryRejected("busy", "the arm is executing another trajectory")
+            if self.state == DriverState.ERROR and self.error not in (ErrorCode.NO_STATE,):
+                raise TrajectoryRejected("driver_error", f"driver in error: {self.message}")
+            if self.state == DriverState.STOPPED:
+                self.backend.resume()
+            self.tracker.reset(reading.positions)
+            job = _Job(checked, reading.positions.copy())
+            job.t0 = time.monotonic()
+            self._job = job
+            self.state, self.error, self.message = DriverState.MOVING, ErrorCode.OK, ""
+        return job
+
+    def execute(self, traj: Trajectory, timeout: float | None = None) -> ExecutionResult:
+        """Validate, run, and wait until done (or stopped)."""
+        job = self.submit(traj)
+        limit = timeout if timeout is not None else traj.duration + self.settle_timeout + 5.0
+        if not job.done.wait(limit):
+            self.stop()
+            job.done.wait(1.0)
+        return job.result or ExecutionResult(False, float("nan"), job.max_err, limit, True, "timed out")
+
+    def stop(self, timeout: float = 1.0) -> float:
+        """Abort any motion and hold; returns seconds until the loop acted (at most about one cycle)."""
+        t0 = time.monotonic()
+        self._stop_ack.clear()
+        self._stop_req.set()
+        if self._running:
+            self._stop_ack.wait(timeout)
+        else:
+            self._do_stop()
+        return time.monotonic() - t0
+
+    def set_gripper(self, fraction: float) -> float:
+        return self.backend.set_gripper(float(np.clip(fraction, 0.0, 1.0)))
+
+    # -- the loop -------------------------------------------------------------------------------------------
+    def _do_stop(self) -> None:
+        q = self.tracker.hold()
+        try:
+            self.backend.stop()
+        finally:
+            self._stop_req.clear()
+            self._stop_ack.set()
+        self._finish(False, "stopped", stopped=True)
+        self.state = DriverState.STOPPED
+        log.info("stopped, holding %s", np.round(q, 4).tolist())
+
+    def _finish(self, ok: bool, message: str, stopped: bool = False) -> None:
+        with self._lock:
+            job, self._job = self._job, None
+        if job is None:
+            return
+        r = self.last_reading
+        err = float(np.max(np.abs(r.positions - job.traj.goal))) if r is not None else float("nan")
+        job.result = ExecutionResult(ok, err, job.max_err, time.monotonic() - job.t0, stopped, message)
+        self.last_result = job.result
+        if self.state == DriverState.MOVING:
+            self.state = DriverState.IDLE
+        job.done.set()
+
+    def _loop(self) -> None:
+        next_t = time.monotonic()
+        last = None
+        while self._running:
+            now = time.monotonic()
+            if last is not None:
+                self.periods.append(now - last)
+            last = now
+            try:
+                self._cycle(now)
+            except Exception as e:  # noqa: BLE001 - the loop must survive a backend hiccup and report it
+                self._set_error(ErrorCode.COMMAND_FAILED, f"{type(e).__name__}: {e}")
+                self._finish(False, str(e))
+            next_t += self.dt
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_t = time.monotonic()  # overran: do not try to catch up with a burst
+
+    def _cycle(self, now: float) -> None:
+        reading = self.backend.read_state()
+        if reading is not None:
+            self.last_reading = reading
+            if self.state == DriverState.ERROR and self.error == ErrorCode.NO_STATE:
+                self.state, self.error, self.message = DriverState.IDLE, ErrorCode.OK, ""
+                self.tracker.reset(reading.positions)
+        st = self.backend.status()
+        if st.error == ErrorCode.HARDWARE and self.state != DriverState.ERROR:
+            self._set_error(ErrorCode.HARDWARE, st.message)
+            self._finish(False, st.message)
+        if self._stop_req.is_set():
+            self._do_stop()
+            return
+        job = self._job
+        if job is None:
+            return
+        t = now - job.t0
+        q_ref, dq_ref = sample(job.traj, t, job.start_q)
+        q_set, dq_set, reached = self.tracker.update(q_ref, dq_ref)
+        self.backend.send_joint_setpoint(q_set, dq_set)
+        if reading is not None:
+            job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_ref))))
+        if t >= job.traj.duration and reached:
+            err = float(np.max(np.abs(reading.positions - job.traj.goal))) if reading is not None else np.inf
+            if err <= self.goal_tolerance:
+                self._finish(True, "goal reached")
+                return
+            job.settle_since = job.settle_since or now
+            if now - job.settle_since > self.settle_timeout:
+                self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
+
+    # -- reporting ------------------------------------------------------------------------------------------
+    def loop_stats(self) -> dict[str, float]:
+        """Control-loop period statistics over the recent cycles (seconds)."""
+        per = np.array(self.periods)
+        if len(per) < 2:
+            return {"nominal": self.dt, "count": int(len(per))}
+        dev = np.abs(per - self.dt)
+        return {"nominal": self.dt, "count": int(len(per)), "mean": float(per.mean()), "std": float(per.std()),
+                "jitter_p50": float(np.percentile(dev, 50)), "jitter_p95": float(np.percentile(dev, 95)),
+                "jitter_p99": float(np.percentile(dev, 99)), "max": float(per.max())}
+
+    def status_json(self) -> dict[str, Any]:
+        st = self.backend.status()
+        d: dict[str, Any] = {
+            "state": self.state.value,
+            "error": {"code": self.error.value, "message": self.message},
+            "hw_error": int(st.hw_error),
+            "hw_warn": int(st.hw_warn),
+            "busy": self.busy(),
+            "loop": self.loop_stats(),
+        }
+        if self.last_result is not None:
+            d["last_result"] = self.last_result.to_json()
+        return d

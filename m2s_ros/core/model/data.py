@@ -1,0 +1,162 @@
+"""In-memory step samples for training and evaluation, and the preprocessing that inference shares.
+
+Samples follow the dataset contract (docs/CONTRACTS.md): `image` uint8 (S, S) line drawing, `points` float32
+(C, N, 3) canonical clouds, `T_cam_canon` (C, 4, 4), `T_mesh_canon` (C, 4, 4), `equiv` int64 (C,), `family`,
+`item_id`. On 2 CPU cores a data-loader with workers only costs: the whole split is kept in memory, images already
+resized to the model's size and clouds already subsampled (with a per-sample seeded choice of points, which does
+not change under rigid motion), and batches are cut from that.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+log = logging.getLogger(__name__)
+
+
+def prepare_image(image: np.ndarray, size: int) -> torch.Tensor:
+    """uint8 (H, W) or (H, W, 3) drawing, black ink on white -> float (1, size, size) in [0, 1], ink = 1.
+
+    Non-square images are padded with white to a square first (the drawing keeps its aspect ratio).
+    """
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = img[..., :3].mean(axis=-1)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {np.asarray(image).shape}")
+    img = img.astype(np.float32)
+    if img.max() > 1.0 or np.asarray(image).dtype == np.uint8:
+        img = img / 255.0
+    h, w = img.shape
+    if h != w:
+        s = max(h, w)
+        canvas = np.ones((s, s), np.float32)
+        canvas[(s - h) // 2:(s - h) // 2 + h, (s - w) // 2:(s - w) // 2 + w] = img
+        img = canvas
+    x = torch.from_numpy(1.0 - img)[None, None]
+    if x.shape[-1] != size:
+        # area averaging keeps thin lines visible when shrinking; bilinear when enlarging
+        mode = "area" if x.shape[-1] > size else "bilinear"
+        x = F.interpolate(x, size=(size, size), mode=mode, **({} if mode == "area" else {"align_corners": False}))
+    return x[0].clamp(0.0, 1.0)
+
+
+def subsample_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(C, M, 3) -> (C, n, 3): a random subset per component (with repeats only when M < n), in random order."""
+    pts = np.asarray(points, np.float32)
+    C, M, _ = pts.shape
+    out = np.empty((C, n, 3), np.float32)
+    for c in range(C):
+        idx = rng.permutation(M)[:n] if M >= n else rng.integers(0, M, n)
+        out[c] = pts[c, idx]
+    return out
+
+
+@dataclass
+class StepSample:
+    image: torch.Tensor          # (1, S, S) float16, ink = 1
+    points: torch.Tensor         # (C, n, 3) float32 canonical
+    T_cam_canon: torch.Tensor    # (C, 4, 4) float32
+    equiv: torch.Tensor          # (C,) int64
+    family: str
+    item_id: str
+
+
+def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: int) -> StepSample:
+    """One dataset sample (contract dict) -> a StepSample ready for batching."""
+    def arr(v: Any) -> np.ndarray:
+        return v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
+
+    rng = np.random.default_rng(seed)
+    pts = subsample_points(arr(raw["points"]), n_points, rng)
+    return StepSample(
+        image=prepare_image(arr(raw["image"]), image_size).to(torch.float16),
+        points=torch.from_numpy(pts),
+        T_cam_canon=torch.from_numpy(arr(raw["T_cam_canon"]).astype(np.float32)),
+        equiv=torch.from_numpy(arr(raw["equiv"]).astype(np.int64)),
+        family=str(raw.get("family", "unknown")),
+        item_id=str(raw.get("item_id", "")),
+    )
+
+
+def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
+    """Pad to the largest component count; `mask` (B, C) marks real components."""
+    B = len(samples)
+    C = max(len(s.equiv) for s in samples)
+    N = samples[0].points.shape[1]
+    points = torch.zeros(B, C, N, 3)
+    T = torch.eye(4).repeat(B, C, 1, 1)
+    equiv = torch.full((B, C), -1, dtype=torch.long)
+    mask = torch.zeros(B, C, dtype=torch.bool)
+    for b, s in enumerate(samples):
+        c = len(s.equiv)
+        points[b, :c] = s.points
+        T[b, :c] = s.T_cam_canon
+        equiv[b, :c] = s.equiv
+        mask[b, :c] = True
+    # padded slots get unique negative ids so they never count as equivalent to anything
+    pad_ids = -1 - torch.arange(C).expand(B, C)
+    equiv = torch.where(mask, equiv, pad_ids)
+    return {"image": torch.stack([s.image for s in samples]).float(), "points": points, "T_cam_canon": T,
+            "equiv": equiv, "mask": mask, "family": [s.family for s in samples],
+            "item_id": [s.item_id for s in samples]}
+
+
+def load_split(root: str | Path, split: str, image_size: int, n_points: int, seed: int = 0,
+               max_samples: int | None = None, progress: bool = True) -> list[StepSample]:
+    """All samples of a split of the pose dataset (via `PoseStepDataset`), preprocessed into memory."""
+    from m2s_ros.core.furniture.dataset import PoseStepDataset  # the dataset module is another area's
+
+    ds = PoseStepDataset(str(root), split)
+    n = len(ds) if max_samples is None else min(len(ds), int(max_samples))
+    order: Iterable[int] = range(n)
+    if progress:
+        from tqdm import tqdm
+        order = tqdm(order, desc=f"load {split}", unit="sample", leave=False)
+    out = [to_step_sample(ds[i], image_size, n_points, seed * 1_000_003 + i) for i in order]
+    log.info("loaded %d %s samples from %s", len(out), split, root)
+    return out
+
+
+def synthetic_samples(n: int, seed: int = 0, image_size: int = 128, n_points: int = 512,
+                      components: Sequence[int] = (2, 3, 4, 5)) -> list[StepSample]:
+    """Random samples of the contract's shapes, for tests and smoke runs (no learnable structure beyond the
+    clouds' shapes and a drawing of the component centres)."""
+    from m2s_ros.core.geometry import canonicalize
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        C = int(rng.choice(components))
+        # group 0: a unique part; group 1: identical copies (like legs)
+        proto_leg = rng.normal(size=(n_points, 3)) * np.array([0.2, 0.03, 0.03])
+        clouds, equiv, T = [], [], []
+        for c in range(C):
+            if c == 0:
+                cloud = rng.normal(size=(n_points, 3)) * np.array([0.25, 0.2, 0.02])
+            else:
+                cloud = proto_leg[rng.permutation(n_points)]
+            canon, _ = canonicalize(cloud)
+            clouds.append(canon.astype(np.float32))
+            equiv.append(0 if c == 0 else 1)
+            q = rng.normal(size=4)
+            from scipy.spatial.transform import Rotation
+            Tc = np.eye(4)
+            Tc[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+            Tc[:3, 3] = rng.uniform(-0.3, 0.3, 3)
+            T.append(Tc)
+        img = np.full((image_size, image_size), 255, np.uint8)
+        for Tc in T:  # a dot where each component sits, so the image carries some signal
+            u = int(np.clip((Tc[0, 3] + 0.4) / 0.8 * image_size, 0, image_size - 1))
+            v = int(np.clip((Tc[1, 3] + 0.4) / 0.8 * image_size, 0, image_size - 1))
+            img[max(0, v - 2):v + 3, max(0, u - 2):u + 3] = 0
+        raw = {"image": img, "points": np.stack(clouds), "T_cam_canon": np.stack(T).astype(np.float32),
+               "equiv": np.array(equiv), "family": "synthetic", "item_id": f"syn{k // 4}"}
+        out.append(to_step_sample(raw, image_size, n_points, seed + k))
+    return out

@@ -1,0 +1,308 @@
+"""`m2s-train --config <yaml> [--resume]`: train the per-step pose estimator.
+
+Seeded; AdamW with linear warm-up then a cosine decay; the whole training split in memory (no loader workers on a
+2-core CPU); a tqdm progress bar; a JSONL metrics log; model checkpoints hold config and weights together, and the
+optimizer state lives in a separate `train_state.pt` used only by `--resume`.
+
+With `train.time_budget_min` and no `max_steps`, the number of steps is fixed after the first timed steps
+(budget / measured step time) so the cosine schedule ends when the budget does; that number is saved and reused on
+resume. The final model is exported (fp16 if asked) to `out.export`.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import math
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from .checkpoint import load_model, read_checkpoint, save_checkpoint
+from .data import StepSample, collate, load_split, synthetic_samples
+from .evaluate import evaluate_model
+from .losses import LossWeights, pose_loss
+from .net import ModelConfig, PoseNet, build_model, count_parameters
+
+log = logging.getLogger(__name__)
+
+DEFAULTS: dict[str, Any] = {
+    "name": "ours",
+    "seed": 0,
+    "data": {"root": "data/pose_v1", "split": "train", "synthetic": 0, "val_items_fraction": 0.05,
+             "max_samples": None, "max_val_samples": 256},
+    "model": {},
+    "loss": {"permute": True},
+    "train": {"batch_size": 16, "lr": 5.0e-4, "min_lr_fraction": 0.02, "weight_decay": 1.0e-4,
+              "warmup_steps": 200, "max_steps": None, "time_budget_min": None, "timing_steps": 20,
+              "grad_clip": 1.0, "log_every": 20, "val_every": 500, "checkpoint_every": 250, "threads": 1},
+    "out": {"dir": "runs/train/ours", "export": None, "export_fp16": True},
+}
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in (over or {}).items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """The training config: the YAML merged over DEFAULTS; unknown top-level keys are an error."""
+    with open(path) as f:
+        user = yaml.safe_load(f) or {}
+    unknown = set(user) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown config sections: {sorted(unknown)}")
+    cfg = _merge(DEFAULTS, user)
+    ModelConfig.from_dict(cfg["model"])  # validate early
+    return cfg
+
+
+def set_key(cfg: dict[str, Any], dotted: str, value: Any) -> None:
+    """cfg["a"]["b"] = value for "a.b"; the section must exist (typos fail loudly)."""
+    keys = dotted.split(".")
+    d = cfg
+    for k in keys[:-1]:
+        if not isinstance(d.get(k), dict):
+            raise ValueError(f"no config section {k!r} in {dotted!r}")
+        d = d[k]
+    d[keys[-1]] = value
+
+
+def lr_factor(step: int, warmup: int, total: int, min_fraction: float) -> float:
+    """Linear warm-up to 1, then cosine down to min_fraction at `total`."""
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_fraction + (1.0 - min_fraction) * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+def split_val(samples: list[StepSample], fraction: float, seed: int) -> tuple[list[StepSample], list[StepSample]]:
+    """Hold out whole items (never the same item on both sides) for validation during training."""
+    items = sorted({s.item_id for s in samples})
+    rng = random.Random(seed)
+    rng.shuffle(items)
+    n_val = int(round(len(items) * fraction)) if fraction > 0 else 0
+    val_items = set(items[:n_val])
+    return [s for s in samples if s.item_id not in val_items], [s for s in samples if s.item_id in val_items]
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _loss_weights(cfg: dict[str, Any]) -> tuple[LossWeights, bool]:
+    lc = dict(cfg["loss"])
+    permute = bool(lc.pop("permute", True))
+    if cfg["model"].get("variant") == "no_permutation":
+        permute = False
+    return LossWeights(**lc), permute
+
+
+class Trainer:
+    """Holds the model, optimizer and data of one run; `run()` trains until the step budget is spent."""
+
+    def __init__(self, cfg: dict[str, Any], train: list[StepSample], val: list[StepSample], out_dir: Path):
+        self.cfg, self.train, self.val, self.out_dir = cfg, train, val, out_dir
+        tc = cfg["train"]
+        self.model: PoseNet = build_model(ModelConfig.from_dict(cfg["model"]))
+        self.weights, self.permute = _loss_weights(cfg)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
+        self.step = 0
+        self.samples_seen = 0
+        self.train_time_s = 0.0
+        self.max_steps: int | None = tc["max_steps"]
+        self.rng = np.random.default_rng(cfg["seed"])
+        self.order: list[int] = []
+        self.last_val: dict[str, Any] = {}
+
+    # -- state -------------------------------------------------------------------------------------------------
+    def meta(self) -> dict[str, Any]:
+        return {"step": self.step, "samples_seen": self.samples_seen, "train_time_s": round(self.train_time_s, 1),
+                "max_steps": self.max_steps, "data_root": self.cfg["data"]["root"], "seed": self.cfg["seed"],
+                "n_train_samples": len(self.train), "n_val_samples": len(self.val), "val": self.last_val,
+                "n_parameters": count_parameters(self.model)}
+
+    def save(self) -> None:
+        save_checkpoint(self.out_dir / "last.pt", self.model, self.cfg, self.meta())
+        torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "samples_seen": self.samples_seen,
+                    "train_time_s": self.train_time_s, "max_steps": self.max_steps, "order": self.order,
+                    "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
+                   self.out_dir / "train_state.pt")
+
+    def resume(self) -> None:
+        ckpt = read_checkpoint(self.out_dir / "last.pt")
+        self.model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                                    for k, v in ckpt["state_dict"].items()})
+        st = torch.load(self.out_dir / "train_state.pt", map_location="cpu", weights_only=False)
+        self.opt.load_state_dict(st["optimizer"])
+        self.step, self.samples_seen = st["step"], st["samples_seen"]
+        self.train_time_s, self.max_steps, self.order = st["train_time_s"], st["max_steps"], st["order"]
+        self.rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        log.info("resumed at step %d (%.0f s trained)", self.step, self.train_time_s)
+
+    # -- training ----------------------------------------------------------------------------------------------
+    def next_batch(self) -> dict[str, Any]:
+        bs = self.cfg["train"]["batch_size"]
+        if len(self.order) < bs:
+            self.order += self.rng.permutation(len(self.train)).tolist()
+        idx, self.order = self.order[:bs], self.order[bs:]
+        return collate([self.train[i] for i in idx])
+
+    def train_step(self, batch: dict[str, Any], lr: float) -> dict[str, float]:
+        self.model.train()
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        image = batch["image"] if self.model.uses_image else None
+        pred = self.model(image, batch["points"], batch["mask"], batch["equiv"])
+        loss, terms, _ = pose_loss(pred, batch["T_cam_canon"], batch["points"], batch["mask"], batch["equiv"],
+                                   self.weights, permute=self.permute)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip = self.cfg["train"]["grad_clip"]
+        if clip:
+            terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip))
+        self.opt.step()
+        return terms
+
+    def validate(self) -> dict[str, Any]:
+        if not self.val:
+            return {}
+        n = self.cfg["data"]["max_val_samples"]
+        metrics = evaluate_model(self.model, self.val[:n] if n else self.val)
+        self.last_val = {"step": self.step, **metrics.get("all", {})}
+        return metrics
+
+    def run(self, log_file: Path, progress: bool = True) -> dict[str, Any]:
+        tc = self.cfg["train"]
+        budget_s = tc["time_budget_min"] * 60.0 if tc["time_budget_min"] else None
+        if self.max_steps is None and budget_s is None:
+            raise ValueError("set train.max_steps or train.time_budget_min")
+        from tqdm import tqdm
+        bar = tqdm(total=self.max_steps, initial=self.step, desc=self.cfg["name"], unit="step",
+                   disable=not progress, dynamic_ncols=True)
+        timing: list[float] = []
+        with open(log_file, "a") as logf:
+            def write(rec: dict[str, Any]) -> None:
+                logf.write(json.dumps(rec) + "\n")
+                logf.flush()
+
+            while True:
+                if self.max_steps is not None and self.step >= self.max_steps:
+                    break
+                if budget_s is not None and self.train_time_s >= budget_s * 1.05:
+                    log.warning("time budget spent at step %d before max_steps", self.step)
+                    break
+                total = self.max_steps or 10 ** 9
+                lr = tc["lr"] * lr_factor(self.step, tc["warmup_steps"], total, tc["min_lr_fraction"])
+                t0 = time.perf_counter()
+                terms = self.train_step(self.next_batch(), lr)
+                dt = time.perf_counter() - t0
+                self.train_time_s += dt
+                self.step += 1
+                self.samples_seen += tc["batch_size"]
+                if self.max_steps is None:
+                    timing.append(dt)
+                    if len(timing) >= tc["timing_steps"]:
+                        # median step time of the first steps fixes the schedule's length to the budget
+                        per_step = float(np.median(timing[2:] or timing))
+                        self.max_steps = max(self.step + 1, int((budget_s - self.train_time_s) / per_step)
+                                             + self.step)
+                        log.info("%.2f s/step -> max_steps = %d for %.0f min", per_step, self.max_steps,
+                                 budget_s / 60)
+                        bar.reset(total=self.max_steps)
+                        bar.update(self.step)
+                bar.update(1)
+                if self.step % tc["log_every"] == 0 or self.step == 1:
+                    rec = {"step": self.step, "samples": self.samples_seen, "train_time_s": round(self.train_time_s, 1),
+                           "lr": lr, **{k: round(v, 6) for k, v in terms.items()}}
+                    write(rec)
+                    bar.set_postfix(loss=f"{terms['total']:.4f}", lr=f"{lr:.1e}")
+                if tc["val_every"] and self.step % tc["val_every"] == 0:
+                    m = self.validate()
+                    if m:
+                        write({"step": self.step, "train_time_s": round(self.train_time_s, 1), "val": m})
+                if tc["checkpoint_every"] and self.step % tc["checkpoint_every"] == 0:
+                    self.save()
+            if self.last_val.get("step") != self.step:
+                m = self.validate()
+                if m:
+                    write({"step": self.step, "train_time_s": round(self.train_time_s, 1), "val": m, "final": True})
+        bar.close()
+        self.save()
+        return self.meta()
+
+
+def _load_data(cfg: dict[str, Any]) -> tuple[list[StepSample], list[StepSample]]:
+    dc, mc = cfg["data"], ModelConfig.from_dict(cfg["model"])
+    if dc.get("synthetic"):
+        samples = synthetic_samples(int(dc["synthetic"]), cfg["seed"], mc.image_size, mc.n_points)
+    else:
+        samples = load_split(dc["root"], dc["split"], mc.image_size, mc.n_points, cfg["seed"], dc["max_samples"])
+    if not samples:
+        raise ValueError(f"no training samples in {dc['root']} ({dc['split']})")
+    return split_val(samples, dc["val_items_fraction"], cfg["seed"])
+
+
+def train_from_config(cfg: dict[str, Any], resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train per cfg; returns the run's meta (step, time, validation metrics, export path)."""
+    torch.set_num_threads(int(cfg["train"]["threads"]))
+    _seed_all(int(cfg["seed"]))
+    out_dir = Path(cfg["out"]["dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_load = time.perf_counter()
+    train, val = _load_data(cfg)
+    log.info("data: %d train / %d val samples (%.0f s to load)", len(train), len(val), time.perf_counter() - t_load)
+    trainer = Trainer(cfg, train, val, out_dir)
+    if resume:
+        trainer.resume()
+    with open(out_dir / "config.yaml", "w") as f:
+        yaml.safe_dump(cfg, f, sort_keys=False)
+    log.info("model %s: %d parameters", cfg["model"].get("variant", "ours"), count_parameters(trainer.model))
+    meta = trainer.run(out_dir / "metrics.jsonl", progress=progress)
+    if cfg["out"].get("export"):
+        path = save_checkpoint(cfg["out"]["export"], trainer.model, cfg, meta, fp16=bool(cfg["out"]["export_fp16"]))
+        meta["export"] = str(path)
+        # the exported file must give the same poses as the trained model (fp16 rounding aside)
+        load_model(path)
+    return meta
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="m2s-train", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", required=True, help="training config YAML (config/train/*.yaml)")
+    ap.add_argument("--resume", action="store_true", help="continue from <out.dir>/last.pt + train_state.pt")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config value, e.g. --set data.root=/tmp/pose --set train.max_steps=10")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
+    ap.add_argument("--json", action="store_true", help="print the run summary as one JSON line at the end")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = load_config(args.config)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set needs KEY=VALUE, got {item!r}")
+        set_key(cfg, key, yaml.safe_load(value))
+    ModelConfig.from_dict(cfg["model"])
+    meta = train_from_config(cfg, resume=args.resume, progress=not args.no_progress)
+    summary = {"name": cfg["name"], **meta}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        log.info("done: %s", json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,580 @@
+"""Identify part candidates against the job's bodies by registration, giving each body's T_world_body.
+
+Per candidate cluster and shape class: hypotheses from the cluster's PCA frame (24 axis assignments) and, where
+those do not explain the cluster (touching parts, odd partial views), from global FPFH + RANSAC; each refined by
+point-to-plane ICP (scene -> model, robust kernel, so extra points of a touching part do not drag it) and scored by
+render-and-compare: scene points explained by the posed model, minus pixels where the posed model would hide
+surface that the camera actually sees behind it (free-space violations). The best accepted hypothesis over all
+clusters is taken, its points removed, and the search repeats on what is left (several parts in one cluster), until
+nothing acceptable remains. Instances of equivalent bodies are then assigned (Hungarian; nearest previous pose when
+there is one). What is left over is reported as unknown objects; bodies never found are reported missing.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_to_json, transform_points
+from m2s_ros.core.perception.models import CUBE_ROTATIONS, BodyModel, build_models
+from m2s_ros.core.perception.segment import (
+    Candidate,
+    SceneCloud,
+    SegmentParams,
+    candidates_from_segmentation,
+    cluster,
+    segment_scene,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class IdentifyParams:
+    voxel_coarse_m: float = 0.010
+    voxel_fine_m: float = 0.004
+    inlier_m: float = 0.007  # a scene point within this of the posed model is explained by it
+    remove_m: float = 0.012  # points this close to an accepted part are consumed by it
+    depth_tol_m: float = 0.012  # render-and-compare tolerance
+    image_scale: int = 2  # render-and-compare at 1/scale resolution
+    max_violation: float = 0.12  # reject a pose if this share of its projected pixels sees through it
+    min_inliers: int = 80
+    min_inlier_ratio: float = 0.25  # explained share of the candidate points near the model
+    min_unknown_points: int = 150
+    min_unknown_extent_m: float = 0.02
+    global_registration: str = "auto"  # "auto" (when PCA hypotheses fail), "always", "never"
+    ransac_iterations: int = 40000
+    max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
+    max_classes_fine: int = 2  # classes refined per candidate ...
+    class_shortlist: float = 0.6  # ... unless their coarse score is this close to the best
+    seed: int = 0
+
+
+@dataclass
+class Observation:
+    """What the camera gave: depth (metres, 0 = none, already filtered), intrinsics and pose."""
+
+    depth: np.ndarray
+    K: np.ndarray
+    T_world_optical: np.ndarray
+
+    @property
+    def eye(self) -> np.ndarray:
+        return self.T_world_optical[:3, 3]
+
+
+@dataclass
+class ClassModel:
+    index: int
+    rep: BodyModel
+    tree: cKDTree  # dense canonical samples
+    fine: Any  # open3d cloud with normals (canonical)
+    coarse: Any
+    coarse_fpfh: Any
+    proj_points: np.ndarray  # canonical points used for projection
+    proj_points_coarse: np.ndarray
+    max_extent: float
+
+
+@dataclass
+class Hypothesis:
+    T_world_canon: np.ndarray
+    score: float = -np.inf
+    n_inliers: int = 0
+    inlier_mask: np.ndarray | None = None  # over the candidate's active points
+    rmse: float = np.inf
+    visible: int = 0
+    violation: int = 0
+    model_px: int = 0
+    near_points: int = 0
+
+    @property
+    def violation_frac(self) -> float:
+        return self.violation / max(self.model_px, 1)
+
+    @property
+    def visible_fraction(self) -> float:
+        return self.visible / max(self.model_px, 1)
+
+    @property
+    def fitness(self) -> float:
+        """Agreement of the posed model with the image where both see something: 1 = no contradiction."""
+        return self.visible / max(self.visible + self.violation, 1)
+
+
+@dataclass
+class Detection:
+    shape_class: int
+    candidate: int
+    hyp: Hypothesis
+    pix: np.ndarray  # flat pixel indices of the explained points
+    body: BodyModel | None = None
+    T_world_body: np.ndarray | None = None
+    label: int = 0
+
+
+@dataclass
+class UnknownObject:
+    candidate: int
+    points: np.ndarray
+    pix: np.ndarray
+    label: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "centroid": [float(v) for v in self.points.mean(axis=0)],
+            "extent": [float(v) for v in self.points.max(0) - self.points.min(0)],
+            "n_points": int(len(self.points)),
+        }
+
+
+@dataclass
+class SceneResult:
+    """Everything one capture found; `to_json` gives the scene_parts payload (without the schema field)."""
+
+    detections: list[Detection]
+    unknown: list[UnknownObject]
+    missing: list[dict[str, str]]
+    mode: str
+    seconds: float
+    n_candidates: int
+    image_shape: tuple[int, int]
+    notes: list[str] = field(default_factory=list)
+
+    def parts_json(self) -> list[dict[str, Any]]:
+        out = []
+        for d in self.detections:
+            b = d.body
+            assert b is not None and d.T_world_body is not None
+            out.append({
+                "id": b.id, "label": d.label, **({"name": b.name} if b.name else {}),
+                "mesh": b.meshes[0], "meshes": list(b.meshes),
+                "pose": pose_to_json(d.T_world_body),
+                "fitness": round(float(d.hyp.fitness), 4),
+                "visible_fraction": round(float(d.hyp.visible_fraction), 4),
+                "inlier_rmse_mm": round(1e3 * float(d.hyp.rmse), 3),
+                "n_points": int(d.hyp.n_inliers),
+            })
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "frame": "world", "mode": self.mode, "parts": self.parts_json(),
+            "unknown": [u.to_json() for u in self.unknown], "missing": list(self.missing),
+            "n_candidates": self.n_candidates, "seconds": round(self.seconds, 4), "notes": list(self.notes),
+        }
+
+    def masks(self) -> list[tuple[int, np.ndarray, bool]]:
+        """(label, boolean mask, is_part) per labelled thing, for the Set-of-Marks image."""
+        h, w = self.image_shape
+        out = []
+        for d in self.detections:
+            m = np.zeros(h * w, bool)
+            m[d.pix] = True
+            out.append((d.label, m.reshape(h, w), True))
+        for u in self.unknown:
+            m = np.zeros(h * w, bool)
+            m[u.pix] = True
+            out.append((u.label, m.reshape(h, w), False))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> Any:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
+    return pc
+
+
+def _fpfh(pc: Any, voxel: float) -> Any:
+    import open3d as o3d
+
+    return o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+
+
+def build_class_model(index: int, rep: BodyModel, params: IdentifyParams) -> ClassModel:
+    rng = np.random.default_rng(params.seed)
+
+    def thin(spacing: float) -> Any:
+        # a random subset keeps true face normals (voxel averaging would cancel them on thin boards and edges)
+        n = min(len(rep.canon_points), max(50, int(rep.area / spacing**2)))
+        ix = rng.choice(len(rep.canon_points), n, replace=False)
+        return _o3d_cloud(rep.canon_points[ix], rep.canon_normals[ix])
+
+    fine = thin(params.voxel_fine_m)
+    coarse = thin(params.voxel_coarse_m)
+    proj = rep.canon_points
+    proj_c = np.asarray(coarse.points)
+    if len(proj) > 40000:
+        proj = proj[rng.choice(len(proj), 40000, replace=False)]
+    return ClassModel(index, rep, cKDTree(rep.canon_points), fine, coarse, _fpfh(coarse, params.voxel_coarse_m),
+                      proj, proj_c, float(np.max(rep.extents)))
+
+
+
+
+class Identifier:
+    """Stateless per call apart from cached class models (bodies are rebuilt only when the request changes)."""
+
+    def __init__(self, params: IdentifyParams = IdentifyParams(), segment_params: SegmentParams = SegmentParams()):
+        self.params = params
+        self.segment_params = segment_params
+        self._key: tuple | None = None
+        self.bodies: list[BodyModel] = []
+        self.classes: list[ClassModel] = []
+        self.load_failures: list[dict[str, str]] = []
+
+    # -- models ---------------------------------------------------------------------------------------------
+    def set_bodies(self, specs: list[dict[str, Any]], base_dir: str | None = None) -> None:
+        import json
+
+        key = (json.dumps(specs, sort_keys=True), base_dir)
+        if key == self._key:
+            return
+        self.bodies, reps, self.load_failures = build_models(specs, base_dir)
+        self.classes = [build_class_model(ci, self.bodies[r], self.params) for ci, r in enumerate(reps)]
+        self._key = key
+        log.info("perception models: %d bodies in %d shape classes", len(self.bodies), len(self.classes))
+
+    # -- the whole pipeline ---------------------------------------------------------------------------------
+    def detect(self, depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
+               prior: dict[str, np.ndarray] | None = None, segmentation: np.ndarray | None = None
+               ) -> SceneResult:
+        """Identify and localise the bodies set with `set_bodies` in one depth image.
+
+        `segmentation` switches to the ORACLE mode (evaluation only): candidates come from the simulator's
+        segmentation image instead of table removal and clustering; identification is unchanged.
+        """
+        t0 = time.perf_counter()
+        notes: list[str] = []
+        candidates, fg, d = segment_scene(depth, K, T_world_optical, self.segment_params)
+        mode = "registration"
+        if segmentation is not None:
+            mode = "oracle_segmentation"
+            candidates = [c for _sid, c in candidates_from_segmentation(fg, segmentation)]
+            notes.append("ORACLE: candidates from the simulator's segmentation (evaluation only)")
+        obs = Observation(d, K, T_world_optical)
+        dets, unknown = self._identify(candidates, fg.shape, obs)
+        self._assign_instances(dets, prior or {})
+        found = {d.body.id for d in dets if d.body is not None}
+        missing = [{"id": b.id, **({"name": b.name} if b.name else {}), "reason": "not found in view"}
+                   for b in self.bodies if b.id not in found]
+        missing += [{"id": f["id"], "reason": f["reason"]} for f in self.load_failures]
+        if not candidates:
+            notes.append("nothing above the table")
+        self._label(dets, unknown, K)
+        return SceneResult(dets, unknown, missing, mode, time.perf_counter() - t0, len(candidates),
+                           fg.shape, notes)
+
+    # -- identification -------------------------------------------------------------------------------------
+    def _identify(self, candidates: list[Candidate], shape: tuple[int, int], obs: Observation
+                  ) -> tuple[list[Detection], list[UnknownObject]]:
+        p = self.params
+        remaining = {c.index: 0 for c in self.classes}
+        for b in self.bodies:
+            remaining[b.shape_class] += 1
+        active = {c.index: np.ones(len(c.points), bool) for c in candidates}
+        by_index = {c.index: c for c in candidates}
+        coarse: dict[tuple[int, int], list[Hypothesis]] = {}
+        fine: dict[tuple[int, int], Hypothesis | None] = {}
+        dets: list[Detection] = []
+        while True:
+            best: tuple[float, int, int, Hypothesis] | None = None
+            for c in candidates:
+                m = active[c.index]
+                if m.sum() < p.min_inliers:
+                    continue
+                live = [cm for cm in self.classes if remaining[cm.index] > 0]
+                for cm in live:
+                    if (c.index, cm.index) not in coarse:
+                        coarse[(c.index, cm.index)] = self._coarse_register(cm, c.points[m], obs)
+                # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
+                ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
+                                key=lambda cm: -coarse[(c.index, cm.index)][0].score)
+                if not ranked:
+                    continue
+                top = coarse[(c.index, ranked[0].index)][0].score
+                accepted = 0
+                for n, cm in enumerate(ranked):
+                    key = (c.index, cm.index)
+                    if n >= p.max_classes_fine and (accepted or n >= 2 * p.max_classes_fine):
+                        break
+                    if accepted and coarse[key][0].score < p.class_shortlist * top:
+                        break
+                    if key not in fine:
+                        fine[key] = self._refine(cm, c.points[m], coarse[key], obs)
+                    h = fine[key]
+                    if h is None:
+                        continue
+                    accepted += 1
+                    if best is None or h.score > best[0]:
+                        best = (h.score, c.index, cm.index, h)
+            if best is None:
+                break
+            _, ci, k, h = best
+            c = by_index[ci]
+            idx = np.flatnonzero(active[ci])
+            pts = c.points[idx]
+            q = transform_points(invert(h.T_world_canon), pts)
+            dist, _ = self.classes[k].tree.query(q, k=1)
+            explained = idx[dist < p.inlier_m]
+            consumed = idx[dist < p.remove_m]
+            dets.append(Detection(k, ci, h, c.pix[explained]))
+            active[ci][consumed] = False
+            remaining[k] -= 1
+            for cache in (coarse, fine):
+                for key in [kk for kk in cache if kk[0] == ci]:
+                    del cache[key]
+        unknown: list[UnknownObject] = []
+        for c in candidates:
+            m = active[c.index]
+            if m.sum() < p.min_unknown_points:
+                continue
+            sub = SceneCloud(c.points[m], c.pix[m], shape)
+            sp = SegmentParams(**{**self.segment_params.__dict__, "min_cluster_points": p.min_unknown_points})
+            for part in cluster(sub, sp):
+                if np.max(part.extent()) >= p.min_unknown_extent_m:
+                    unknown.append(UnknownObject(c.index, part.points, part.pix))
+        return dets, unknown
+
+    def _coarse_register(self, cm: ClassModel, pts: np.ndarray, obs: Observation) -> list[Hypothesis]:
+        """Coarse poses of class `cm` in these scene points, best first (PCA axis assignments, FPFH + RANSAC)."""
+        import open3d as o3d
+
+        p = self.params
+        reg = o3d.pipelines.registration
+        coarse = _o3d_cloud(pts).voxel_down_sample(p.voxel_coarse_m)
+        cp = np.asarray(coarse.points)
+        if len(cp) < 10:
+            return []
+        # a cluster fits in a model of its size, or contains it (touching parts); far smaller: not this class
+        if np.linalg.norm(cp.max(0) - cp.min(0)) < 0.25 * cm.max_extent:
+            return []
+        # parts rest on the table: first try the cluster's horizontal principal axes with z up, then its full PCA
+        # frame (tilted parts); each with every axis assignment the cluster's extents allow
+        scored: list[Hypothesis] = []
+        for frame in (_horizontal_frame, pca_canonical_frame):
+            T_ws = frame(cp)
+            local = transform_points(invert(T_ws), cp)
+            e_s = local.max(0) - local.min(0)
+            e_m = cm.rep.extents
+            for R in CUBE_ROTATIONS:
+                i, j = np.nonzero(R)  # canonical axis j lies along scene axis i
+                if np.all(e_s[i] <= 1.15 * e_m[j] + 0.015):
+                    T0 = T_ws @ _rot4(R)
+                    if frame is _horizontal_frame:
+                        # resting on the table: centre half the vertical extent up, xy at the cluster's box centre
+                        # (a centroid of the visible side would start ICP on the wrong face)
+                        T0[:2, 3] = T_ws[:2, :2] @ ((local.max(0) + local.min(0))[:2] / 2) + T_ws[:2, 3]
+                        T0[2, 3] = e_m[j[i == 2][0]] / 2
+                    scored.append(self._coarse(cm, coarse, T0, obs))
+            best_ratio = max((s.n_inliers / len(cp) for s in scored if s.violation_frac <= p.max_violation),
+                             default=0.0)
+            if best_ratio >= 0.9:
+                break
+        if p.global_registration == "always" or (p.global_registration == "auto" and best_ratio < 0.8):
+            coarse.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * p.voxel_coarse_m, max_nn=30))
+            coarse.orient_normals_towards_camera_location(obs.eye)
+            f = _fpfh(coarse, p.voxel_coarse_m)
+            o3d.utility.random.seed(p.seed)
+            res = reg.registration_ransac_based_on_feature_matching(
+                coarse, cm.coarse, f, cm.coarse_fpfh, False, 1.5 * p.voxel_coarse_m,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                 reg.CorrespondenceCheckerBasedOnDistance(1.5 * p.voxel_coarse_m)],
+                reg.RANSACConvergenceCriteria(p.ransac_iterations, 0.999),
+            )
+            if res.fitness > 0:
+                scored.append(self._coarse(cm, coarse, invert(np.asarray(res.transformation)), obs))
+        scored.sort(key=lambda s: -s.score)
+        return scored
+
+    def _refine(self, cm: ClassModel, pts: np.ndarray, scored: list[Hypothesis], obs: Observation
+                ) -> Hypothesis | None:
+        """Fine ICP of the best distinct coarse poses; the best one if it passes the acceptance tests."""
+        p = self.params
+        fine = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
+        out: Hypothesis | None = None
+        tried: list[np.ndarray] = []
+        for s in scored:
+            if len(tried) >= p.max_hypotheses_fine:
+                break
+            if any(_close(s.T_world_canon, T) for T in tried):
+                continue
+            tried.append(s.T_world_canon)
+            T = _icp(fine, cm.fine, s.T_world_canon, [3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [15, 15])
+            h = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
+            if out is None or h.score > out.score:
+                out = h
+        if out is None:
+            return None
+        if (out.violation_frac > p.max_violation or out.n_inliers < p.min_inliers
+                or out.n_inliers < p.min_inlier_ratio * max(out.near_points, 1)):
+            return None
+        return out
+
+    def _coarse(self, cm: ClassModel, coarse: Any, T0: np.ndarray, obs: Observation) -> Hypothesis:
+        T = _icp(coarse, cm.coarse, T0, [2.5 * self.params.voxel_coarse_m], [12], point_to_plane=True)
+        return self._score(cm, np.asarray(coarse.points), T, obs, cm.proj_points_coarse, 4 * self.params.image_scale,
+                           point_area=self.params.voxel_coarse_m ** 2, inlier_m=self.params.voxel_coarse_m)
+
+    def _score(self, cm: ClassModel, pts: np.ndarray, T_world_canon: np.ndarray, obs: Observation,
+               model_points: np.ndarray, scale: int, point_area: float | None = None,
+               inlier_m: float | None = None) -> Hypothesis:
+        """Render-and-compare score; `point_area` is the surface one scene point stands for (None: a pixel's)."""
+        p = self.params
+        q = transform_points(invert(T_world_canon), pts)
+        dist, _ = cm.tree.query(q, k=1, distance_upper_bound=0.05)
+        inl = dist < (inlier_m or p.inlier_m)
+        n_inl = int(inl.sum())
+        near = int((dist < 0.03).sum())
+        rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if n_inl else np.inf
+        vis, viol, occ, tot, zmed = _render_compare(obs, transform_points(T_world_canon, model_points), scale,
+                                                    p.depth_tol_m)
+        # a free-space violation costs twice the scene points its pixel's surface would hold
+        pixel_area = (zmed * scale / obs.K[0, 0]) ** 2
+        per_point = point_area if point_area is not None else (zmed / obs.K[0, 0]) ** 2
+        score = n_inl - 2.0 * viol * pixel_area / max(per_point, 1e-12)
+        return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near)
+
+    # -- instances and labels -------------------------------------------------------------------------------
+    def _assign_instances(self, dets: list[Detection], prior: dict[str, np.ndarray]) -> None:
+        for cm in self.classes:
+            ds = [d for d in dets if d.shape_class == cm.index]
+            bs = [b for b in self.bodies if b.shape_class == cm.index]
+            if not ds:
+                continue
+            T_bodies = [[_body_pose(d.hyp.T_world_canon, b) for b in bs] for d in ds]
+            cost = np.zeros((len(ds), len(bs)))
+            for i, d in enumerate(ds):
+                for j, b in enumerate(bs):
+                    # fitness is equal across identical bodies: keep a body where it was seen last, else in order
+                    if b.id in prior:
+                        c_now = transform_points(T_bodies[i][j], b.centroid[None])[0]
+                        c_then = transform_points(prior[b.id], b.centroid[None])[0]
+                        cost[i, j] = float(np.linalg.norm(c_now - c_then))
+                    else:
+                        cost[i, j] = 1e-3 * (i + j) if len(prior) else 1e-6 * abs(i - j)
+                    cost[i, j] -= d.hyp.fitness
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols):
+                ds[i].body = bs[j]
+                ds[i].T_world_body = T_bodies[i][j]
+
+    @staticmethod
+    def _label(dets: list[Detection], unknown: list[UnknownObject], K: np.ndarray) -> None:
+        """Numbers 1..n on parts in reading order of the image (rows of ~1/6 height, then left to right)."""
+        def key(pix: np.ndarray) -> tuple[float, float]:
+            w = int(round(2 * K[0, 2])) or 1
+            v, u = np.divmod(pix, w)
+            return (float(np.median(v)) // (2 * K[1, 2] / 6), float(np.median(u)))
+
+        ordered = sorted(dets, key=lambda d: key(d.pix) if len(d.pix) else (1e9, 1e9))
+        for i, d in enumerate(ordered):
+            d.label = i + 1
+        dets.sort(key=lambda d: d.label)
+        for j, u in enumerate(unknown):
+            u.label = len(dets) + j + 1
+
+
+def _horizontal_frame(points: np.ndarray) -> np.ndarray:
+    """Frame at the centroid with z up and x along the cloud's main horizontal direction."""
+    c = points.mean(axis=0)
+    xy = points[:, :2] - c[:2]
+    w, V = np.linalg.eigh(xy.T @ xy / max(len(xy), 1))
+    a = V[:, np.argmax(w)]
+    T = np.eye(4)
+    T[:3, 0] = [a[0], a[1], 0.0]
+    T[:3, 1] = [-a[1], a[0], 0.0]
+    T[:3, 3] = c
+    return T
+
+
+def _rot4(R: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+def _close(A: np.ndarray, B: np.ndarray, t: float = 0.01, r: float = 0.1) -> bool:
+    dR = A[:3, :3].T @ B[:3, :3]
+    ang = np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
+    return bool(np.linalg.norm(A[:3, 3] - B[:3, 3]) < t and ang < r)
+
+
+def _body_pose(T_world_repcanon: np.ndarray, body: BodyModel) -> np.ndarray:
+    """T_world_body of a class member from the representative's canonical pose (canon_b = G @ canon_rep)."""
+    G = np.eye(4)
+    G[:3, :3] = body.G_rep
+    return T_world_repcanon @ invert(G) @ invert(body.T_body_canon)
+
+
+def _icp(src: Any, tgt: Any, T_world_canon: np.ndarray, dists: list[float], iters: list[int],
+         point_to_plane: bool = True) -> np.ndarray:
+    """Refine T_world_canon by ICP of scene points (src, world) onto model points (tgt, canonical, normals)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = invert(T_world_canon)  # world -> canon
+    for dmax, it in zip(dists, iters):
+        est = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dmax)) if point_to_plane
+               else reg.TransformationEstimationPointToPoint())
+        res = reg.registration_icp(src, tgt, dmax, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
+        T = np.asarray(res.transformation)
+    return invert(T)
+
+
+def _render_compare(obs: Observation, model_world: np.ndarray, scale: int, tol: float
+                    ) -> tuple[int, int, int, int, float]:
+    """Project posed model points (z-buffer at 1/scale resolution) and compare with the observed depth.
+
+    Returns pixel counts (visible: observed depth agrees; violation: the camera sees farther, i.e. through the
+    model; occluded: something nearer; total: model pixels with an observation, inside the image).
+    """
+    K = obs.K
+    h, w = obs.depth.shape
+    hs, ws = (h + scale - 1) // scale, (w + scale - 1) // scale
+    cam = transform_points(invert(obs.T_world_optical), model_world)
+    cam = cam[cam[:, 2] > 0.05]
+    uf = np.rint(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]).astype(np.int64)  # full-res pixel of each point
+    vf = np.rint(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]).astype(np.int64)
+    inside = (uf >= 0) & (uf < w) & (vf >= 0) & (vf < h)
+    if not inside.any():
+        return 0, 0, 0, 0, 1.0
+    uf, vf, zz = uf[inside], vf[inside], cam[inside, 2]
+    # per coarse pixel the nearest model point wins, and the observation is read at *that* point's own pixel
+    # (a coarse pixel on the silhouette would otherwise read the table beside the part)
+    order = np.argsort(-zz, kind="stable")  # far to near: with repeated indices the last write stays
+    uf, vf, zz = uf[order], vf[order], zz[order]
+    flat = (vf // scale) * ws + uf // scale
+    zbuf = np.full(hs * ws, np.inf)
+    src = np.zeros(hs * ws, np.int64)
+    zbuf[flat] = zz
+    src[flat] = vf * w + uf
+    px = np.flatnonzero(np.isfinite(zbuf))
+    obs_d = obs.depth.reshape(-1)[src[px]]
+    zm = zbuf[px]
+    valid = obs_d > 0
+    dd = obs_d[valid] - zm[valid]
+    vis = int((np.abs(dd) <= tol).sum())
+    viol = int((dd > tol).sum())
+    occ = int((dd < -tol).sum())
+    return vis, viol, occ, int(valid.sum()), float(np.median(zm))
+
+
+def detect_scene(bodies: list[dict[str, Any]], depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
+                 params: IdentifyParams = IdentifyParams(), segmentation: np.ndarray | None = None) -> SceneResult:
+    """One-shot convenience: models from body specs, then detect (tests, tools)."""
+    ident = Identifier(params)
+    ident.set_bodies(bodies)
+    return ident.detect(depth, K, T_world_optical, segmentation=segmentation)

@@ -1,0 +1,288 @@
+"""Part and body models for identification: surface samples, canonical frames, shape classes, symmetries.
+
+A *body* is what can be seen as one rigid thing: a single part, or a fastened subassembly (several meshes with
+poses relative to the body frame). Its frame is the mesh frame of its meshes (the assembled item's frame), so its
+geometry is generally far from the origin; registration works in the body's PCA canonical frame and converts back.
+Bodies whose shapes coincide up to a rigid motion (identical legs, slats) share a *shape class*: one registration
+serves them all, and instances are assigned afterwards.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_from_json, rotation_geodesic, transform_points
+
+log = logging.getLogger(__name__)
+
+SAMPLE_SPACING_M = 0.003  # dense surface sampling (render-and-compare, symmetry tests)
+
+
+@dataclass
+class Symmetry:
+    """Rigid symmetries of a shape in its canonical frame: a finite set of rotations (identity included) and,
+    for a shape of revolution, the continuous axis (canonical frame) it is symmetric about."""
+
+    rotations: list[np.ndarray] = field(default_factory=lambda: [np.eye(3)])
+    axis: np.ndarray | None = None
+
+    def describe(self) -> str:
+        s = f"{len(self.rotations)} discrete"
+        return s + (", continuous about an axis" if self.axis is not None else "")
+
+
+@dataclass
+class BodyModel:
+    id: str
+    name: str | None
+    meshes: list[str]
+    mesh_poses: list[np.ndarray]  # T_body_mesh
+    points: np.ndarray  # (N, 3) dense surface samples, body frame
+    normals: np.ndarray  # (N, 3)
+    T_body_canon: np.ndarray
+    canon_points: np.ndarray  # points in the canonical frame
+    canon_normals: np.ndarray
+    extents: np.ndarray  # canonical bounding box size (x >= y >= z roughly)
+    area: float
+    shape_class: int = -1
+    G_rep: np.ndarray = field(default_factory=lambda: np.eye(3))  # canon points ~= G_rep @ rep canon points
+    symmetry: Symmetry = field(default_factory=Symmetry)
+
+    @property
+    def centroid(self) -> np.ndarray:
+        """Canonical origin (surface-sample centroid) in the body frame."""
+        return self.T_body_canon[:3, 3]
+
+
+_MESH_CACHE: dict[tuple[str, float], Any] = {}
+
+
+def _load_mesh(path: str) -> Any:
+    import trimesh
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"mesh not found: {path}")
+    key = (str(p.resolve()), p.stat().st_mtime)
+    if key not in _MESH_CACHE:
+        m = trimesh.load(str(p), force="mesh", process=True)
+        if m.is_empty or len(m.faces) == 0:
+            raise ValueError(f"mesh has no faces: {path}")
+        _MESH_CACHE[key] = m
+    return _MESH_CACHE[key]
+
+
+def sample_surface(meshes: Sequence[Any], poses: Sequence[np.ndarray], spacing: float, seed: int
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Roughly even surface samples (and face normals) of meshes placed at poses; total area."""
+    import trimesh
+
+    pts, nrm, area = [], [], 0.0
+    rng_seed = seed
+    for m, T in zip(meshes, poses):
+        n = max(200, int(m.area / spacing**2))
+        p, fi = trimesh.sample.sample_surface(m, n, seed=rng_seed)
+        rng_seed += 1
+        pts.append(transform_points(T, p))
+        nrm.append(np.asarray(m.face_normals)[fi] @ T[:3, :3].T)
+        area += float(m.area)
+    return np.concatenate(pts), np.concatenate(nrm), area
+
+
+def body_from_spec(spec: dict[str, Any], base_dir: str | Path | None = None, seed: int = 0) -> BodyModel:
+    """A BodyModel from a detect-request body: {id, name?, meshes: [{path, pose?}]} (pose = T_body_mesh)."""
+    meshes, poses, paths = [], [], []
+    for m in spec["meshes"]:
+        path = Path(m["path"])
+        if base_dir is not None and not path.is_absolute():
+            path = Path(base_dir) / path
+        meshes.append(_load_mesh(str(path)))
+        poses.append(pose_from_json(m["pose"]) if m.get("pose") else np.eye(4))
+        paths.append(str(path))
+    # seed from the geometry so equal meshes sample the same way in every process
+    h = int(hashlib.sha1("|".join(paths).encode()).hexdigest()[:8], 16)
+    pts, nrm, area = sample_surface(meshes, poses, SAMPLE_SPACING_M, seed + h % 1000)
+    verts = np.concatenate([transform_points(T, np.asarray(m.vertices)) for m, T in zip(meshes, poses)])
+    T_bc = box_frame(verts)
+    cp = transform_points(invert(T_bc), pts)
+    cn = nrm @ T_bc[:3, :3]
+    return BodyModel(
+        id=str(spec["id"]), name=spec.get("name"), meshes=paths, mesh_poses=poses, points=pts, normals=nrm,
+        T_body_canon=T_bc, canon_points=cp, canon_normals=cn, extents=cp.max(0) - cp.min(0), area=area,
+    )
+
+
+def box_frame(vertices: np.ndarray) -> np.ndarray:
+    """T_body_canon: the minimum-volume oriented bounding box, axes by decreasing extent, origin at its centre.
+
+    Unlike a PCA frame, its axes follow the faces of box-like parts even when two extents are equal (a square
+    stick, a cube), which symmetry detection and equivalence tests need.
+    """
+    import trimesh
+
+    try:
+        to_origin, ext = trimesh.bounds.oriented_bounds(np.asarray(vertices, float))
+    except Exception:  # noqa: BLE001 - degenerate hull (flat or tiny): PCA is good enough
+        return pca_canonical_frame(vertices)
+    T = np.linalg.inv(to_origin)
+    order = np.argsort(-np.asarray(ext), kind="stable")
+    R = T[:3, :3][:, order]
+    if np.linalg.det(R) < 0:
+        R[:, 2] = -R[:, 2]
+    T[:3, :3] = R
+    return T
+
+
+def _cube_rotations() -> list[np.ndarray]:
+    """The 24 proper rotations that permute (and flip) the coordinate axes."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            for i, (j, sg) in enumerate(zip(perm, signs)):
+                R[i, j] = sg
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return out
+
+
+CUBE_ROTATIONS = _cube_rotations()
+
+
+def _chamfer(a: np.ndarray, tree_b: cKDTree) -> tuple[float, float]:
+    d, _ = tree_b.query(a, k=1)
+    return float(d.mean()), float(np.percentile(d, 95))
+
+
+def _subsample(p: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    if len(p) <= n:
+        return p
+    return p[np.random.default_rng(seed).choice(len(p), n, replace=False)]
+
+
+def _same_shape(a: np.ndarray, tree_b: cKDTree, tol_mean: float, tol_p95: float) -> bool:
+    m, p95 = _chamfer(a, tree_b)
+    return m < tol_mean and p95 < tol_p95
+
+
+def assign_shape_classes(bodies: list[BodyModel], tol_m: float = 0.002) -> list[int]:
+    """Group bodies with the same shape (up to a rigid motion); returns the representative index per class."""
+    reps: list[int] = []
+    for i, b in enumerate(bodies):
+        b.shape_class = -1
+        for ci, r in enumerate(reps):
+            rep = bodies[r]
+            if np.any(np.abs(np.sort(rep.extents) - np.sort(b.extents)) > 3 * tol_m):
+                continue
+            if abs(rep.area - b.area) > 0.03 * max(rep.area, 1e-9):
+                continue
+            tree = cKDTree(b.canon_points)
+            sub = _subsample(rep.canon_points, 3000)
+            for G in CUBE_ROTATIONS:
+                if _same_shape(sub @ G.T, tree, 1.5 * tol_m, 4 * tol_m):
+                    b.shape_class, b.G_rep = ci, G
+                    break
+            if b.shape_class >= 0:
+                break
+        if b.shape_class < 0:
+            b.shape_class = len(reps)
+            b.G_rep = np.eye(3)
+            reps.append(i)
+    return reps
+
+
+def _axis_rot(axis: int, angle: float) -> np.ndarray:
+    v = np.zeros(3)
+    v[axis] = angle
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def find_symmetry(canon_points: np.ndarray, tol_m: float | None = None) -> Symmetry:
+    """Symmetries of a shape about its canonical (PCA) axes: 2- and 4-fold turns, and revolution."""
+    pts = _subsample(canon_points, 2500, seed=1)
+    tree = cKDTree(canon_points)
+    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    tol = tol_m if tol_m is not None else max(0.0025, 0.006 * size)
+
+    def sym(R: np.ndarray) -> bool:
+        return _same_shape(pts @ R.T, tree, tol, 3 * tol)
+
+    gens: list[np.ndarray] = []
+    axis = None
+    for ax in range(3):
+        if sym(_axis_rot(ax, 2 * np.pi / 7)) and sym(_axis_rot(ax, 2 * np.pi / 11)):
+            axis = np.eye(3)[ax]
+            continue
+        for n in (4, 2):
+            if sym(_axis_rot(ax, 2 * np.pi / n)):
+                gens.append(_axis_rot(ax, 2 * np.pi / n))
+                break
+    # close the group (at most 24 proper rotations of a box-like shape)
+    group = [np.eye(3)]
+    frontier = list(gens)
+    while frontier and len(group) < 48:
+        R = frontier.pop()
+        if any(np.allclose(R, G, atol=1e-6) for G in group):
+            continue
+        group.append(R)
+        frontier.extend(R @ g for g in gens)
+    return Symmetry(group, axis)
+
+
+def symmetric_rotation_error(R_est: np.ndarray, R_gt: np.ndarray, sym: Symmetry,
+                             T_body_canon: np.ndarray | None = None) -> float:
+    """Rotation error (radians) of a body pose modulo the body's symmetries.
+
+    R_est, R_gt: rotations of T_world_body; `sym` is in the canonical frame given by T_body_canon.
+    """
+    Rbc = np.eye(3) if T_body_canon is None else T_body_canon[:3, :3]
+    # world orientation of the canonical frame
+    Ce, Cg = R_est @ Rbc, R_gt @ Rbc
+    best = np.inf
+    for G in sym.rotations:
+        Cg_g = Cg @ G
+        if sym.axis is not None:
+            a = sym.axis
+            c = float(np.clip((Ce @ a) @ (Cg_g @ a), -1.0, 1.0))
+            err = float(np.arccos(c))
+        else:
+            err = rotation_geodesic(Ce, Cg_g)
+        best = min(best, err)
+    return best
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, body: BodyModel) -> tuple[float, float]:
+    """(translation error of the body's centroid in metres, rotation error in radians modulo symmetry)."""
+    c = body.centroid
+    dt = float(np.linalg.norm(transform_points(T_est, c[None])[0] - transform_points(T_gt, c[None])[0]))
+    dr = symmetric_rotation_error(T_est[:3, :3], T_gt[:3, :3], body.symmetry, body.T_body_canon)
+    return dt, dr
+
+
+def build_models(specs: list[dict[str, Any]], base_dir: str | Path | None = None
+                 ) -> tuple[list[BodyModel], list[int], list[dict[str, str]]]:
+    """Models for every loadable body, the class representatives, and a report of bodies that failed to load."""
+    bodies, failed = [], []
+    for s in specs:
+        try:
+            bodies.append(body_from_spec(s, base_dir))
+        except (OSError, ValueError, KeyError) as e:
+            failed.append({"id": str(s.get("id", "?")), "reason": f"{type(e).__name__}: {e}"})
+    reps = assign_shape_classes(bodies)
+    for ci, r in enumerate(reps):
+        symm = find_symmetry(bodies[r].canon_points)
+        for b in bodies:
+            if b.shape_class == ci:
+                # members' canonical frames differ from the representative's by G_rep: conjugate
+                b.symmetry = Symmetry([b.G_rep @ R @ b.G_rep.T for R in symm.rotations],
+                                      None if symm.axis is None else b.G_rep @ symm.axis)
+    return bodies, reps, failed

@@ -1,0 +1,183 @@
+"""Depth image -> world-frame cloud -> table plane removed -> part candidates (clusters).
+
+All functions are pure numpy/open3d and keep, for every point, the pixel it came from, so a cluster (or a part
+found inside it) can be drawn back into the image (Set-of-Marks labels, masks).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from m2s_ros.core.geometry import transform_points
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SceneCloud:
+    """Valid depth pixels back-projected into `world` (points[i] came from pixel pix[i] = row * W + col)."""
+
+    points: np.ndarray  # (N, 3) world
+    pix: np.ndarray  # (N,) flat pixel index
+    shape: tuple[int, int]  # (H, W)
+
+
+@dataclass
+class Candidate:
+    """One cluster above the table: a part, several touching parts, or an unknown object."""
+
+    index: int
+    points: np.ndarray  # (N, 3) world
+    pix: np.ndarray  # (N,) flat pixel index
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.points.mean(axis=0)
+
+    def extent(self) -> np.ndarray:
+        return self.points.max(axis=0) - self.points.min(axis=0)
+
+
+@dataclass
+class SegmentParams:
+    smooth: bool = True  # edge-preserving smoothing first (like the RealSense spatial filter)
+    table_height_m: float = 0.006  # points below this over the fitted plane belong to the table
+    table_search_m: float = 0.03  # RANSAC looks for the plane among points this close to z = 0
+    workspace_min: tuple[float, float, float] = (-0.62, -0.42, -0.02)
+    workspace_max: tuple[float, float, float] = (0.62, 0.42, 0.6)
+    voxel_m: float = 0.006  # clustering resolution
+    cluster_eps_m: float = 0.013
+    min_cluster_points: int = 60  # at full resolution
+    extra: dict = field(default_factory=dict)
+
+
+def valid_depth(depth: np.ndarray, near: float = 0.05, far: float = 10.0) -> np.ndarray:
+    """Finite, in-range depth (0 and NaN are 'no return' in the ROS/RealSense conventions)."""
+    d = np.asarray(depth)
+    return np.isfinite(d) & (d > near) & (d < far)
+
+
+def smooth_depth(depth: np.ndarray, sigma_m: float = 0.012) -> np.ndarray:
+    """Edge-preserving smoothing that never bleeds into holes (0 stays 0, far from any depth in range)."""
+    import cv2
+
+    d = np.where(valid_depth(depth), depth, 0.0).astype(np.float32)
+    out = cv2.bilateralFilter(d, d=5, sigmaColor=sigma_m, sigmaSpace=2.0)
+    out[d == 0] = 0.0
+    return out
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray) -> SceneCloud:
+    """Every valid pixel as a world point (OpenCV pinhole: x right, y down, z forward)."""
+    h, w = depth.shape
+    ok = valid_depth(depth).reshape(-1)
+    pix = np.flatnonzero(ok)
+    z = depth.reshape(-1)[pix].astype(np.float64)
+    v, u = np.divmod(pix, w)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    pts = transform_points(T_world_optical, np.stack([x, y, z], axis=1))
+    return SceneCloud(pts, pix, (h, w))
+
+
+def fit_table_plane(points: np.ndarray, search_m: float = 0.03, rng: np.random.Generator | None = None
+                    ) -> np.ndarray | None:
+    """Plane (a, b, c, d), normal up, of the table near z = 0 by RANSAC; None if there is no table in view."""
+    import open3d as o3d
+
+    near = points[np.abs(points[:, 2]) < search_m]
+    if len(near) < 200:
+        return None
+    rng = rng or np.random.default_rng(0)
+    if len(near) > 20000:
+        near = near[rng.choice(len(near), 20000, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
+    o3d.utility.random.seed(int(rng.integers(1 << 30)))
+    plane, inliers = pc.segment_plane(distance_threshold=0.004, ransac_n=3, num_iterations=200)
+    plane = np.asarray(plane, float)
+    if plane[2] < 0:
+        plane = -plane
+    if plane[2] < 0.95 or len(inliers) < 0.3 * len(near):  # not the table: keep the known z = 0 instead
+        log.warning("table plane fit rejected (normal %s, %d inliers); using z = 0", plane[:3], len(inliers))
+        return np.array([0.0, 0.0, 1.0, 0.0])
+    # least-squares refinement on the inliers
+    inl = near[np.asarray(inliers)]
+    c = inl.mean(axis=0)
+    _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
+    n = vt[2] if vt[2][2] > 0 else -vt[2]
+    return np.array([*n, -float(n @ c)])
+
+
+def remove_table(cloud: SceneCloud, params: SegmentParams = SegmentParams()) -> tuple[SceneCloud, np.ndarray | None]:
+    """Points above the table (and inside the workspace), and the plane used."""
+    pts = cloud.points
+    lo, hi = np.asarray(params.workspace_min), np.asarray(params.workspace_max)
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    plane = fit_table_plane(pts[inside], params.table_search_m)
+    if plane is None:
+        plane = np.array([0.0, 0.0, 1.0, 0.0])
+    height = pts @ plane[:3] + plane[3]
+    keep = inside & (height > params.table_height_m)
+    return SceneCloud(pts[keep], cloud.pix[keep], cloud.shape), plane
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """(voxel centroids, inverse index: point i lies in voxel inverse[i])."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None], inverse
+
+
+def cluster(cloud: SceneCloud, params: SegmentParams = SegmentParams()) -> list[Candidate]:
+    """Euclidean clusters (DBSCAN on a voxel grid) of the points above the table, largest first."""
+    import open3d as o3d
+
+    if len(cloud.points) < params.min_cluster_points:
+        return []
+    centres, inverse = voxel_keys(cloud.points, params.voxel_m)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
+    labels = np.asarray(pc.cluster_dbscan(eps=params.cluster_eps_m, min_points=3, print_progress=False))
+    point_labels = labels[inverse]
+    out = []
+    for lab in np.unique(point_labels):
+        if lab < 0:
+            continue
+        m = point_labels == lab
+        if m.sum() < params.min_cluster_points:
+            continue
+        out.append(Candidate(0, cloud.points[m], cloud.pix[m]))
+    out.sort(key=lambda c: -len(c.points))
+    for i, c in enumerate(out):
+        c.index = i
+    return out
+
+
+def candidates_from_segmentation(cloud: SceneCloud, segmentation: np.ndarray, min_points: int = 30
+                                 ) -> list[tuple[int, Candidate]]:
+    """ORACLE (evaluation only): candidates from the simulator's segmentation image instead of clustering.
+
+    Returns (segmentation id, candidate) pairs; ids < 0 (table, background) are skipped.
+    """
+    seg = np.asarray(segmentation).reshape(-1)[cloud.pix]
+    out = []
+    for sid in np.unique(seg):
+        if sid < 0:
+            continue
+        m = seg == sid
+        if m.sum() >= min_points:
+            out.append((int(sid), Candidate(len(out), cloud.points[m], cloud.pix[m])))
+    return out
+
+
+def segment_scene(depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
+                  params: SegmentParams = SegmentParams()) -> tuple[list[Candidate], SceneCloud, np.ndarray]:
+    """The whole front end: (candidates, foreground cloud, depth actually used)."""
+    d = smooth_depth(depth) if params.smooth else np.where(valid_depth(depth), depth, 0.0).astype(np.float32)
+    cloud = backproject(d, K, T_world_optical)
+    fg, _plane = remove_table(cloud, params)
+    return cluster(fg, params), fg, d

@@ -1,0 +1,143 @@
+"""Grasp candidates by the paper's heuristics, from a part's points in the world.
+
+- Stick-shaped parts (one PCA axis much longer than the other two): at the centroid, top-down, the fingers closing
+  across the thin horizontal axis (plus a few offsets along the stick, ranked lower, for when the centroid is
+  blocked or out of reach).
+- Flat, thin parts (boards): on a thin edge, the fingers closing across the board's thickness, the tool point
+  `edge_depth` (about 3 cm) inside the edge face ("below the top surface" for a board standing on its edge), on
+  each rim edge whose approach does not come from below.
+
+Tool frame convention (see kinematics.py): z = approach direction, y = closing direction. The planner ranks the
+candidates by reachability (IK, distance from the current configuration) and clearance, and adds the approach
+(pre-grasp `approach_distance` back along z) and the retreat (lift along world +z).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from m2s_ros.core.geometry import invert
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class GraspSettings:
+    stick_ratio: float = 3.0  # longest extent / middle extent above this: a stick
+    board_thickness: float = 0.05  # thinnest extent below this (and not a stick): a board
+    edge_depth: float = 0.03  # m, tool point inside the board's edge
+    max_width: float = 0.080  # m, widest part the open gripper (~85 mm) takes with margin
+    approach_distance: float = 0.10  # m
+    lift_distance: float = 0.10  # m
+    table_clearance: float = 0.004  # m, tool point (closed fingertips) above the table
+    stick_offsets: tuple[float, ...] = (0.0, 0.25, -0.25, 0.45, -0.45)  # fractions of the half length
+    board_offsets: tuple[float, ...] = (0.0, 0.35, -0.35)
+
+    @staticmethod
+    def from_params(p: dict) -> "GraspSettings":
+        d = GraspSettings()
+        kw = {k: type(getattr(d, k))(v) if not isinstance(getattr(d, k), tuple) else tuple(float(x) for x in v)
+              for k, v in p.items() if hasattr(d, k)}
+        return GraspSettings(**kw)
+
+
+@dataclass
+class Grasp:
+    T_world_tool: np.ndarray
+    width: float  # part extent across the fingers, m
+    kind: str  # "stick_top" | "board_edge"
+    prior: float  # geometric preference in [0, 1] (1: the heuristic's first choice)
+
+    @property
+    def approach(self) -> np.ndarray:
+        return self.T_world_tool[:3, 2].copy()
+
+    def pre_grasp(self, distance: float) -> np.ndarray:
+        T = self.T_world_tool.copy()
+        T[:3, 3] -= distance * self.approach
+        return T
+
+    def lifted(self, distance: float) -> np.ndarray:
+        T = self.T_world_tool.copy()
+        T[:3, 3] += distance * Z
+        return T
+
+    def T_tool_mesh(self, T_world_mesh: np.ndarray) -> np.ndarray:
+        return invert(self.T_world_tool) @ T_world_mesh
+
+
+def _frame(z: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+    z = z / np.linalg.norm(z)
+    y = y - (y @ z) * z
+    y = y / np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(y, z), y, z, p
+    return T
+
+
+def part_shape(points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(centre of the extents, axes (3, 3) as columns by decreasing extent, extents, centroid) from PCA."""
+    pts = np.asarray(points_world, float)
+    c = pts.mean(axis=0)
+    _, V = np.linalg.eigh(np.cov((pts - c).T))
+    V = V[:, ::-1]
+    proj = (pts - c) @ V
+    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    ext = hi - lo
+    order = np.argsort(-ext)
+    V, lo, hi, ext = V[:, order], lo[order], hi[order], ext[order]
+    centre = c + V @ ((lo + hi) / 2)
+    return centre, V, ext, c
+
+
+def classify(ext: np.ndarray, s: GraspSettings) -> str:
+    if ext[0] > s.stick_ratio * ext[1]:
+        return "stick"
+    if ext[2] < s.board_thickness:
+        return "board"
+    return "block"
+
+
+def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(), table_z: float = 0.0) -> list[Grasp]:
+    """Candidate grasps, best prior first. Empty when no heuristic fits (e.g. wider than the gripper)."""
+    centre, V, ext, centroid = part_shape(points_world)
+    kind = classify(ext, s)
+    out: list[Grasp] = []
+    if kind in ("stick", "block"):
+        long_axis = V[:, 0]
+        horiz = long_axis - (long_axis @ Z) * Z
+        if np.linalg.norm(horiz) < 1e-3:  # a stick standing upright: close across its thinner axis
+            horiz = V[:, 1] - (V[:, 1] @ Z) * Z
+        horiz /= np.linalg.norm(horiz)
+        close = np.cross(Z, horiz)
+        pts = np.asarray(points_world, float)
+        width = float(np.ptp(pts @ close))
+        if width <= s.max_width:
+            top = float(pts[:, 2].max())
+            for k, off in enumerate(s.stick_offsets):
+                p = centroid + off * ext[0] / 2 * horiz
+                p[2] = max(centroid[2], table_z + s.table_clearance, top - 0.05)
+                for flip in (1.0, -1.0):  # the same grasp turned half a turn about the approach
+                    out.append(Grasp(_frame(-Z, flip * close, p), width, "stick_top", 1.0 - 0.15 * k))
+    if kind in ("board", "block") or not out:
+        thin = V[:, 2]
+        width = float(ext[2])
+        if width <= s.max_width:
+            proj = (np.asarray(points_world, float) - centre) @ V
+            lo, hi = proj.min(axis=0), proj.max(axis=0)
+            for ai, other in ((0, 1), (1, 0)):
+                for sign in (1.0, -1.0):
+                    d = sign * V[:, ai]  # outward normal of the edge face
+                    approach = -d
+                    if approach @ Z > 0.3:  # would come from below the part
+                        continue
+                    edge = hi[ai] if sign > 0 else -lo[ai]
+                    for k, off in enumerate(s.board_offsets):
+                        p = centre + d * (edge - s.edge_depth) + V[:, other] * off * ext[other] / 2
+                        top_down = float(-approach @ Z)  # 1 for a top-down edge grasp
+                        prior = 0.8 - 0.1 * k + 0.15 * top_down
+                        for flip in (1.0, -1.0):
+                            out.append(Grasp(_frame(approach, flip * thin, p), width, "board_edge", prior))
+    out.sort(key=lambda g: -g.prior)
+    return out

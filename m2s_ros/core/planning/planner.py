@@ -1,0 +1,421 @@
+"""`MotionPlanner`: picks, places and free moves for either arm, as checked, time-parameterised trajectories.
+
+A pick: grasp candidates (grasps.py) ranked by reachability and clearance -> RRT-Connect to the pre-grasp ->
+straight approach to the grasp -> (gripper closes) -> straight lift, with the part attached from then on.
+A place: RRT-Connect carrying the part to a pre-place pose `preplace_distance` back along the insertion direction ->
+straight insertion in which the held part may touch its mating parts (and the table when it rests on it) ->
+(gripper opens) -> straight retreat. Each arm plans with the other arm as an obstacle: at its current state, or along
+its registered planned motion (every waypoint of it: a conservative swept volume), so two motions may run at once.
+
+Failures come back as a result with `reason` (no_grasp, no_ik, start_in_collision, goal_in_collision, timeout,
+no_straight_path, trajectory_limits, ...) and a message, never as an exception.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from m2s_ros.core.cell_config import CellConfig
+from m2s_ros.core.geometry import invert, transform_points
+from m2s_ros.core.planning.collision import (
+    Body, CollisionScene, HeldPart, OtherArm, TABLE_ID, make_checker, table_body,
+)
+from m2s_ros.core.planning.grasps import Grasp, GraspSettings, grasp_candidates
+from m2s_ros.core.planning.kinematics import ArmKinematics, gripper_drive_for_width
+from m2s_ros.core.planning.rrt import PlannerSettings, path_length, path_valid, plan_joint_path
+from m2s_ros.core.planning.trajectory import (
+    Trajectory, check_limits, enforce_limits, segments_rest_to_rest, time_optimal,
+)
+
+log = logging.getLogger(__name__)
+
+
+# -- the planner's view of the scene ---------------------------------------------------------------------------------
+@dataclass
+class ScenePart:
+    id: str
+    T_world_mesh: np.ndarray
+    meshes: list = field(default_factory=list)  # paths or (N, 3) vertex arrays, mesh frame
+    points: np.ndarray | None = None  # or a cloud in the mesh frame (perception)
+    fastened_to: list[str] = field(default_factory=list)
+
+    def body(self) -> Body:
+        return Body(self.id, self.T_world_mesh, meshes=list(self.meshes), points=self.points)
+
+    def world_points(self) -> np.ndarray:
+        return transform_points(self.T_world_mesh, self.body().all_points())
+
+
+@dataclass
+class Holding:
+    part: str
+    T_tool_mesh: np.ndarray
+    width: float
+
+
+@dataclass
+class PlanningScene:
+    parts: dict[str, ScenePart] = field(default_factory=dict)
+    arm_states: dict[str, np.ndarray] = field(default_factory=dict)
+    arm_motions: dict[str, np.ndarray] = field(default_factory=dict)  # planned paths (K, 6) of arms now moving
+    holding: dict[str, Holding] = field(default_factory=dict)  # arm -> what it holds
+
+    def group(self, part_id: str) -> list[str]:
+        """The part and everything fastened to it (transitively): a subassembly moves as one."""
+        seen, todo = set(), [part_id]
+        while todo:
+            p = todo.pop()
+            if p in seen or p not in self.parts:
+                continue
+            seen.add(p)
+            todo += self.parts[p].fastened_to
+            todo += [q for q, sp in self.parts.items() if p in sp.fastened_to]
+        return sorted(seen)
+
+
+# -- results ---------------------------------------------------------------------------------------------------------
+@dataclass
+class MotionResult:
+    ok: bool
+    reason: str = ""
+    message: str = ""
+    trajectory: Trajectory | None = None
+    path: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class PickPlan:
+    ok: bool
+    reason: str = ""
+    message: str = ""
+    approach: Trajectory | None = None  # current -> pre-grasp (RRT-Connect)
+    grasp: Trajectory | None = None  # pre-grasp -> grasp (straight)
+    lift: Trajectory | None = None  # grasp -> lifted (straight, part attached)
+    grasp_pose: np.ndarray | None = None  # T_world_tool at the grasp
+    T_tool_mesh: np.ndarray | None = None
+    width: float = 0.0
+    gripper_closed: float = 0.0  # drive value holding the part
+    kind: str = ""
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def q_end(self) -> np.ndarray | None:
+        return None if self.lift is None else self.lift.q[-1]
+
+
+@dataclass
+class PlacePlan:
+    ok: bool
+    reason: str = ""
+    message: str = ""
+    carry: Trajectory | None = None  # current -> pre-place (RRT-Connect, part attached)
+    insert: Trajectory | None = None  # pre-place -> target (straight, mating contact allowed)
+    retreat: Trajectory | None = None  # after release, back along the approach
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def q_end(self) -> np.ndarray | None:
+        return None if self.retreat is None else self.retreat.q[-1]
+
+
+def _corners(path: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Waypoints where the path changes direction (a straight path has two)."""
+    keep = [0]
+    for k in range(1, len(path) - 1):
+        a, b = path[k] - path[keep[-1]], path[k + 1] - path[k]
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        if na < tol or nb < tol:
+            continue
+        if np.linalg.norm(a / na - b / nb) > 1e-4:
+            keep.append(k)
+    return path[keep + [len(path) - 1]]
+
+
+class _Fail(Exception):
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason, self.message = reason, message
+
+
+class MotionPlanner:
+    """Planning for the cell's arms; `checker` is "coal" (default) or "pybullet" (comparison)."""
+
+    def __init__(self, cell: CellConfig, params: dict | None = None, *, checker: str = "coal") -> None:
+        params = params or {}
+        self.cell = cell
+        self.limits = cell.limits
+        self.kin = {a: ArmKinematics.for_cell(cell, a) for a in cell.arms}
+        self.settings = PlannerSettings.from_params(params.get("rrt", {}))
+        self.grasp_settings = GraspSettings.from_params(params.get("grasps", {}))
+        self.checker_kind = params.get("checker", checker) if checker == "coal" else checker
+        self.dt = float(params.get("trajectory_dt", 0.02))
+        self.speed = float(params.get("speed_scale", 1.0))
+        self.cart_step = float(params.get("cartesian_step", 0.005))
+        self.max_joint_jump = float(params.get("max_joint_jump", 0.2))
+        self.preplace = float(params.get("preplace_distance", 0.08))
+        self.max_grasps = int(params.get("max_grasp_candidates", 4))
+        self.ik_seeds = int(params.get("ik_seeds", 8))
+        self.table = table_body(cell.table_size)
+        self.stats = {"checks": 0, "check_s": 0.0}
+
+    # -- scene -> collision checker --------------------------------------------------------------------------------
+    def _other_arms(self, arm: str, scene: PlanningScene) -> list[OtherArm]:
+        out = []
+        for other, kin in self.kin.items():
+            if other == arm:
+                continue
+            motion = scene.arm_motions.get(other)
+            qs = list(motion) if motion is not None and len(motion) else [scene.arm_states.get(other, kin.arm.home)]
+            held = None
+            h = scene.holding.get(other)
+            if h is not None and h.part in scene.parts:
+                held = HeldPart(self._group_body(scene, h.part), h.T_tool_mesh)
+            out.append(OtherArm(kin, [np.asarray(q, float) for q in qs], gripper_drive_for_width(h.width, self.limits)
+                                if h else self.limits.gripper_open, held))
+        return out
+
+    def _group_body(self, scene: PlanningScene, part_id: str) -> Body:
+        """A body of the part and everything fastened to it, in the part's mesh frame."""
+        base = scene.parts[part_id]
+        meshes = []
+        Tinv = invert(base.T_world_mesh)
+        for pid in scene.group(part_id):
+            sp = scene.parts[pid]
+            T_rel = Tinv @ sp.T_world_mesh
+            for vs in sp.body().vertex_sets() if sp.points is None else [sp.points]:
+                meshes.append(transform_points(T_rel, vs))
+        return Body(part_id, base.T_world_mesh, meshes=meshes)
+
+    def _checker(self, arm: str, scene: PlanningScene, *, exclude: Sequence[str] = (), held: Holding | None = None,
+                 gripper: float | None = None, allowed: set | None = None):
+        carried = set(scene.group(held.part)) if held else set()
+        bodies = [self.table] + [sp.body() for pid, sp in scene.parts.items()
+                                 if pid not in exclude and pid not in carried and not self._held_by_other(arm, scene, pid)]
+        cs = CollisionScene(
+            bodies=bodies,
+            held=HeldPart(self._group_body(scene, held.part), held.T_tool_mesh) if held else None,
+            gripper=self.limits.gripper_open if gripper is None else gripper,
+            other_arms=self._other_arms(arm, scene),
+            allowed=allowed or set(),
+        )
+        return make_checker(self.checker_kind, self.kin[arm], cs)
+
+    def _held_by_other(self, arm: str, scene: PlanningScene, pid: str) -> bool:
+        return any(a != arm and pid in scene.group(h.part) for a, h in scene.holding.items())
+
+    def _count(self, checker) -> None:
+        self.stats["checks"] += checker.n_checks
+        self.stats["check_s"] += checker.check_time
+
+    # -- building blocks -------------------------------------------------------------------------------------------
+    def _ik(self, arm: str, T: np.ndarray, q_ref: np.ndarray, checker, seed: int = 0) -> np.ndarray:
+        res = self.kin[arm].ik(T, q_ref, n_seeds=self.ik_seeds, seed=seed, accept=lambda q: not checker.in_collision(q))
+        if res.q is None:
+            raise _Fail("no_ik" if res.reason == "no_ik" else "goal_in_collision",
+                        "no IK solution" if res.reason == "no_ik" else "every IK solution is in collision")
+        return res.q
+
+    def _straight(self, arm: str, q0: np.ndarray, T0: np.ndarray, T1: np.ndarray, checker) -> np.ndarray:
+        """Joint path following the tool's straight line T0 -> T1 (IK chained from q0), collision-checked."""
+        kin = self.kin[arm]
+        dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+        n = max(2, int(np.ceil(dist / self.cart_step)) + 1)
+        from scipy.spatial.transform import Rotation, Slerp
+
+        slerp = Slerp([0, 1], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+        qs, q = [np.asarray(q0, float)], np.asarray(q0, float)
+        for k in range(1, n):
+            s = k / (n - 1)
+            T = np.eye(4)
+            T[:3, :3] = slerp([s]).as_matrix()[0]
+            T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
+            sol = kin.solve_local(T, q)
+            if sol is None:
+                raise _Fail("no_straight_path", f"IK lost the straight line at {s:.0%}")
+            sol = kin.nearest_equivalent(sol, q)
+            if np.max(np.abs(sol - q)) > self.max_joint_jump:
+                raise _Fail("no_straight_path", f"joint jump on the straight line at {s:.0%}")
+            qs.append(sol)
+            q = sol
+        path = np.asarray(qs)
+        if not path_valid(lambda x: not checker.in_collision(x), path, self.settings.verify_resolution):
+            raise _Fail("straight_path_in_collision", "the straight tool motion collides")
+        return path
+
+    def _trajectory(self, path: np.ndarray, checker, straight: bool = False) -> Trajectory:
+        """Time-optimal along the path when the smoothed spline stays collision-free, else stop-at-corner Ruckig."""
+        traj = None
+        if len(path) >= 2:
+            try:
+                cand = enforce_limits(time_optimal(path, self.limits, dt=self.dt, scale=self.speed,
+                                                   densify_step=0.02 if straight else 0.05), self.limits)
+                fine = cand.q[:0]
+                if len(_corners(path)) > 2:  # a spline through corners leaves the checked segments: re-check it
+                    from m2s_ros.core.planning.rrt import densify
+
+                    fine = densify(cand.q, self.settings.verify_resolution)
+                if not check_limits(cand, self.limits) and not any(checker.in_collision(q) for q in fine):
+                    traj = cand
+            except Exception as e:  # noqa: BLE001 - toppra can fail on degenerate paths; the fallback covers it
+                log.debug("toppra failed: %s", e)
+        if traj is None:
+            traj = enforce_limits(segments_rest_to_rest(path, self.limits, dt=self.dt, scale=self.speed), self.limits)
+        bad = check_limits(traj, self.limits)
+        if bad:
+            raise _Fail("trajectory_limits", "; ".join(bad))
+        return traj
+
+    def _free_path(self, arm: str, q0: np.ndarray, q1: np.ndarray, checker) -> tuple[np.ndarray, dict]:
+        kin = self.kin[arm]
+        res = plan_joint_path(lambda q: not checker.in_collision(q), q0, q1, kin.lower, kin.upper, self.settings)
+        if not res.ok:
+            raise _Fail(res.reason, res.message)
+        return res.path, {"rrt_ms": 1e3 * res.stats.get("rrt_s", res.plan_time), "plan_ms": 1e3 * res.plan_time,
+                          "path_length": path_length(res.path), "checks": res.n_checks}
+
+    # -- public API ------------------------------------------------------------------------------------------------
+    def plan_move(self, arm: str, scene: PlanningScene, q_start: Sequence[float], *, goal_joints: Sequence[float] | None = None,
+                  goal_pose: np.ndarray | None = None) -> MotionResult:
+        """Free move to joints or to a tool pose (T_world_tool), holding whatever the arm holds."""
+        t0 = time.perf_counter()
+        try:
+            self._arm(arm)
+            held = scene.holding.get(arm)
+            checker = self._checker(arm, scene, held=held,
+                                    gripper=gripper_drive_for_width(held.width, self.limits) if held else None)
+            q0 = np.asarray(q_start, float)
+            if goal_joints is not None:
+                q1 = np.asarray(goal_joints, float)
+            elif goal_pose is not None:
+                q1 = self._ik(arm, goal_pose, q0, checker)
+            else:
+                raise _Fail("invalid_request", "give goal_joints or goal_pose")
+            path, st = self._free_path(arm, q0, q1, checker)
+            traj = self._trajectory(path, checker)
+            self._count(checker)
+            st.update(total_ms=1e3 * (time.perf_counter() - t0), duration=traj.duration, bound=traj.bound)
+            return MotionResult(True, trajectory=traj, path=path, stats=st)
+        except _Fail as f:
+            return MotionResult(False, f.reason, f.message, stats={"total_ms": 1e3 * (time.perf_counter() - t0)})
+
+    def _arm(self, arm: str) -> None:
+        if arm not in self.kin:
+            raise _Fail("unknown_arm", f"unknown arm {arm!r} (have {sorted(self.kin)})")
+
+    def rank_grasps(self, arm: str, part_id: str, scene: PlanningScene, q_start: np.ndarray) -> list[tuple[float, Grasp, np.ndarray]]:
+        """Feasible grasps (IK, collision-free at grasp and pre-grasp), best first: reachability and clearance."""
+        sp = scene.parts[part_id]
+        pts = np.vstack([scene.parts[p].world_points() for p in scene.group(part_id)])
+        cands = grasp_candidates(pts, self.grasp_settings, table_z=0.0)
+        checker = self._checker(arm, scene)
+        ranked = []
+        for g in cands:
+            if len(ranked) >= self.max_grasps:
+                break
+            try:
+                q_pre = self._ik(arm, g.pre_grasp(self.grasp_settings.approach_distance), q_start, checker)
+                q_g = self._ik(arm, g.T_world_tool, q_pre, checker)
+            except _Fail:
+                continue
+            clearance = checker.min_distance(q_g, "body:") if hasattr(checker, "min_distance") else 0.05
+            # Reachability: near the current configuration; clearance: far from everything but the target.
+            score = g.prior - 0.1 * float(np.linalg.norm(q_pre - q_start)) + 2.0 * min(clearance, 0.05)
+            ranked.append((score, g, q_pre))
+        self._count(checker)
+        ranked.sort(key=lambda r: -r[0])
+        return ranked
+
+    def plan_pick(self, arm: str, part_id: str, scene: PlanningScene, q_start: Sequence[float]) -> PickPlan:
+        t0 = time.perf_counter()
+        try:
+            self._arm(arm)
+            if part_id not in scene.parts:
+                raise _Fail("unknown_part", f"no part {part_id!r} in the scene")
+            q0 = np.asarray(q_start, float)
+            ranked = self.rank_grasps(arm, part_id, scene, q0)
+            if not ranked:
+                raise _Fail("no_grasp", f"no reachable, collision-free grasp of {part_id}")
+            gs = self.grasp_settings
+            last = _Fail("no_grasp", "no grasp could be planned")
+            T_world_mesh = scene.parts[part_id].T_world_mesh
+            for _, g, q_pre in ranked:
+                try:
+                    free = self._checker(arm, scene)
+                    path, st = self._free_path(arm, q0, q_pre, free)
+                    approach = self._trajectory(path, free)
+                    # Descent: the open fingers straddle the part; nothing may touch.
+                    down = self._straight(arm, q_pre, g.pre_grasp(gs.approach_distance), g.T_world_tool, free)
+                    grasp = self._trajectory(down, free, straight=True)
+                    hold = Holding(part_id, g.T_tool_mesh(T_world_mesh), g.width)
+                    closed = gripper_drive_for_width(g.width, self.limits)
+                    # Lift: the part leaves the table (and whatever it rests on) it may touch at first.
+                    under = {frozenset((part_id, TABLE_ID))} | {frozenset((part_id, p)) for p in scene.parts}
+                    lift_checker = self._checker(arm, scene, held=hold, gripper=closed, allowed=under)
+                    up = self._straight(arm, down[-1], g.T_world_tool, g.lifted(gs.lift_distance), lift_checker)
+                    lift = self._trajectory(up, lift_checker, straight=True)
+                    for c in (free, lift_checker):
+                        self._count(c)
+                    st.update(total_ms=1e3 * (time.perf_counter() - t0), n_grasps=len(ranked),
+                              duration=approach.duration + grasp.duration + lift.duration,
+                              bound=approach.bound + grasp.bound + lift.bound)
+                    return PickPlan(True, approach=approach, grasp=grasp, lift=lift, grasp_pose=g.T_world_tool,
+                                    T_tool_mesh=hold.T_tool_mesh, width=g.width, gripper_closed=closed, kind=g.kind,
+                                    stats=st)
+                except _Fail as f:
+                    last = f
+            raise last
+        except _Fail as f:
+            return PickPlan(False, f.reason, f.message, stats={"total_ms": 1e3 * (time.perf_counter() - t0)})
+
+    def plan_place(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
+                   q_start: Sequence[float], *, mating: Sequence[str] = (), insertion_dir: Sequence[float] = (0, 0, -1)) -> PlacePlan:
+        """Carry the held part to its target: pre-place, straight insertion (contact with `mating` parts allowed),
+        release, retreat."""
+        t0 = time.perf_counter()
+        try:
+            self._arm(arm)
+            q0 = np.asarray(q_start, float)
+            d = np.asarray(insertion_dir, float)
+            d = d / np.linalg.norm(d)
+            T_tool_target = T_world_mesh_target @ invert(held.T_tool_mesh)
+            T_pre = T_tool_target.copy()
+            T_pre[:3, 3] -= self.preplace * d
+            closed = gripper_drive_for_width(held.width, self.limits)
+            scene_c = PlanningScene(scene.parts, scene.arm_states, scene.arm_motions, {**scene.holding, arm: held})
+            carry_checker = self._checker(arm, scene_c, held=held, gripper=closed)
+            q_pre = self._ik(arm, T_pre, q0, carry_checker)
+            path, st = self._free_path(arm, q0, q_pre, carry_checker)
+            carry = self._trajectory(path, carry_checker)
+            # Insertion: the held part may touch its mating parts, and the table when it comes to rest on it.
+            allowed = {frozenset((held.part, m)) for m in mating}
+            body = self._group_body(scene_c, held.part)
+            target_pts = transform_points(T_world_mesh_target, body.all_points())
+            if target_pts[:, 2].min() < 0.005:
+                allowed.add(frozenset((held.part, TABLE_ID)))
+            ins_checker = self._checker(arm, scene_c, held=held, gripper=closed, allowed=allowed)
+            ins = self._straight(arm, q_pre, T_pre, T_tool_target, ins_checker)
+            insert = self._trajectory(ins, ins_checker, straight=True)
+            # Released: the part stays at its target; the open gripper backs out along the insertion direction.
+            parts_after = dict(scene.parts)
+            if held.part in parts_after:
+                sp = parts_after[held.part]
+                parts_after[held.part] = ScenePart(sp.id, T_world_mesh_target, sp.meshes, sp.points, sp.fastened_to)
+            holding_after = {a: h for a, h in scene.holding.items() if a != arm}
+            scene_r = PlanningScene(parts_after, scene.arm_states, scene.arm_motions, holding_after)
+            ret_checker = self._checker(arm, scene_r, allowed={frozenset(("gripper", p)) for p in scene_r.group(held.part)})
+            T_ret = T_tool_target.copy()
+            T_ret[:3, 3] -= self.grasp_settings.approach_distance * T_tool_target[:3, 2]
+            ret = self._straight(arm, ins[-1], T_tool_target, T_ret, ret_checker)
+            retreat = self._trajectory(ret, ret_checker, straight=True)
+            for c in (carry_checker, ins_checker, ret_checker):
+                self._count(c)
+            st.update(total_ms=1e3 * (time.perf_counter() - t0), duration=carry.duration + insert.duration + retreat.duration,
+                      bound=carry.bound + insert.bound + retreat.bound)
+            return PlacePlan(True, carry=carry, insert=insert, retreat=retreat, stats=st)
+        except _Fail as f:
+            return PlacePlan(False, f.reason, f.message, stats={"total_ms": 1e3 * (time.perf_counter() - t0)})

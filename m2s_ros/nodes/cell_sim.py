@@ -1,0 +1,376 @@
+"""`cell_sim`: the PyBullet cell (core: m2s_ros.core.sim.world.CellWorld) on ROS.
+
+One physics thread steps the world at `physics_hz`, in real time or as fast as possible (`real_time`), applies the
+newest arm commands before each step, and publishes the arm states (/sim/<arm>/joint_states), the ground-truth part
+poses (/sim/part_poses) and the RGB-D camera (/camera/...). Services change the world (/sim/spawn, /sim/fasten...).
+All PyBullet calls hold one lock: PyBullet is not thread-safe.
+"""
+from __future__ import annotations
+
+import collections
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from m2s_ros.core.drivers.sim import sim_topics
+from m2s_ros.core.geometry import pose_from_json, pose_to_json
+from m2s_ros.core.sim.world import CellWorld
+from m2s_ros.ros.framework import QOS_DEFAULT, JsonServiceError, M2SNode, run_node
+
+# Reliable publishers match both reliable and best-effort subscribers (ros2 CLI habits, RealSense default).
+QOS_STREAM = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+CAMERA_FRAME = "camera_color_optical_frame"
+PART_POSES_HZ = 10.0
+BEHIND_RESET_S = 0.25  # in real time, a stall longer than this is not caught up (sim time slips instead)
+
+
+class CellSimNode(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("cell_sim")
+        self.physics_hz = float(self.param("physics_hz", 240.0))
+        self.real_time = bool(self.param("real_time", True))
+        self.state_rate_hz = float(self.param("state_rate_hz", 60.0))
+        self.camera_enabled = bool(self.param("camera", True))
+        self.lock = threading.RLock()
+        self.world = CellWorld(self.cell, gui=bool(self.param("gui", False)), seed=self.cell.seed,
+                               physics_hz=self.physics_hz)
+        self._pending: dict[str, tuple[list[float], list[float] | None]] = {}
+        self._pending_gripper: dict[str, float] = {}
+        self._cmd_lock = threading.Lock()
+        self.overruns = 0
+        self.render_ms = 0.0
+        # (wall, sim) time over the last ~2 s of steps: the real-time factor
+        self._rtf_window: collections.deque[tuple[float, float]] = collections.deque(maxlen=int(2 * self.physics_hz))
+
+        self.state_pubs = {}
+        for arm in self.cell.arms:
+            t = sim_topics(arm)
+            self.state_pubs[arm] = self.create_publisher(JointState, t["state"], QOS_STREAM)
+            self.create_subscription(JointState, t["command"], lambda m, a=arm: self._on_command(a, m), QOS_DEFAULT,
+                                     callback_group=self.cb_group)
+            self.create_subscription(Float64, t["gripper"], lambda m, a=arm: self._on_gripper(a, m), QOS_DEFAULT,
+                                     callback_group=self.cb_group)
+        self.pub_rgb = self.create_publisher(Image, "/camera/color/image_raw", QOS_STREAM)
+        self.pub_depth = self.create_publisher(Image, "/camera/depth/image_raw", QOS_STREAM)
+        self.pub_info = self.create_publisher(CameraInfo, "/camera/color/camera_info", QOS_STREAM)
+        self.pub_depth_info = self.create_publisher(CameraInfo, "/camera/depth/camera_info", QOS_STREAM)
+        self.pub_seg = self.create_publisher(Image, "/sim/camera/segmentation", QOS_STREAM)
+        self.pub_poses = self.json_publisher("/sim/part_poses", "sim_part_poses")
+
+        self.json_service("/sim/spawn", "spawn_request", self._srv_spawn)
+        self.json_service("/sim/reset", "sim_reset_request", self._srv_reset)
+        self.json_service("/sim/fasten", "fasten_request", self._srv_fasten)
+        self.json_service("/sim/unfasten", "unfasten_request", self._srv_unfasten)
+        self.json_service("/sim/snapshot", "snapshot_request", self._srv_snapshot)
+        self.json_service("/sim/set_joints", "set_joints_request", self._srv_set_joints)
+        self.json_service("/sim/status", "empty_request", self._srv_status, response_schema="sim_status")
+        self.create_service(Trigger, "/sim/clear", self._srv_clear, callback_group=self.cb_group)
+
+        self.renderer = None
+        if self.camera_enabled and bool(self.param("render_process", True)):
+            from m2s_ros.core.sim.render import RenderProcess
+
+            self.renderer = RenderProcess(self.cell)
+        self._frame_queue: queue.Queue = queue.Queue()
+        self._frame_busy = threading.Event()
+        self._running = True
+        self._cam_thread = threading.Thread(target=self._camera_loop, name="camera", daemon=True)
+        self._cam_thread.start()
+        self._t_wall0 = time.monotonic()
+        self._thread = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"physics {self.physics_hz:.0f} Hz ({'real time' if self.real_time else 'as fast as possible'}), "
+            f"camera {self.cell.camera.width}x{self.cell.camera.height} at {self.cell.camera.rate_hz} Hz"
+        )
+
+    # -- commands from the drivers ----------------------------------------------------------------------------
+    def _on_command(self, arm: str, msg: JointState) -> None:
+        names = self.cell.arms[arm].joint_names
+        try:
+            idx = [list(msg.name).index(n) for n in names] if msg.name else list(range(6))
+            q = [float(msg.position[i]) for i in idx]
+            dq = [float(msg.velocity[i]) for i in idx] if len(msg.velocity) == len(msg.position) else None
+        except (ValueError, IndexError):
+            self.get_logger().warning(f"{arm}: joint command needs {names}; got {list(msg.name)}")
+            return
+        if not np.all(np.isfinite(q)):
+            self.get_logger().warning(f"{arm}: non-finite joint command dropped")
+            return
+        with self._cmd_lock:
+            self._pending[arm] = (q, dq)
+
+    def _on_gripper(self, arm: str, msg: Float64) -> None:
+        if np.isfinite(msg.data):
+            with self._cmd_lock:
+                self._pending_gripper[arm] = float(np.clip(msg.data, 0.0, 1.0))
+
+    def _apply_commands(self) -> None:
+        with self._cmd_lock:
+            cmds, grips = self._pending, self._pending_gripper
+            self._pending, self._pending_gripper = {}, {}
+        for arm, (q, dq) in cmds.items():
+            self.world.set_joint_targets(arm, q, dq)
+        for arm, f in grips.items():
+            self.world.set_gripper(arm, f)
+
+    # -- physics loop ---------------------------------------------------------------------------------------
+    def _physics_loop(self) -> None:
+        dt = 1.0 / self.physics_hz
+        every_state = max(1, int(round(self.physics_hz / self.state_rate_hz)))
+        every_poses = max(1, int(round(self.physics_hz / PART_POSES_HZ)))
+        cam_period = 1.0 / self.cell.camera.rate_hz if self.cell.camera.rate_hz > 0 else float("inf")
+        next_cam = time.monotonic() if self.real_time else 0.0  # wall clock in real time, else sim clock
+        t_next = time.monotonic()
+        while self._running and self.context.ok():
+            try:
+                with self.lock:
+                    self._apply_commands()
+                    self.world.step(1)
+                    n = self.world.steps
+                    if n % every_state == 0:
+                        self._publish_states()
+                    if n % every_poses == 0:
+                        self._publish_poses()
+                    self._rtf_window.append((time.monotonic(), self.world.sim_time))
+                clock = time.monotonic() if self.real_time else self.world.sim_time
+                if self.camera_enabled and clock >= next_cam and not self._frame_busy.is_set():
+                    next_cam = max(next_cam + cam_period, clock)  # never a burst of frames after a stall
+                    self._request_frame()
+            except Exception as e:  # noqa: BLE001 - keep stepping; report
+                self.get_logger().error(f"physics step failed: {type(e).__name__}: {e}")
+                time.sleep(0.01)
+            if self.real_time:
+                t_next += dt
+                delay = t_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -BEHIND_RESET_S:
+                    self.overruns += 1
+                    t_next = time.monotonic()
+            elif n % 64 == 0:
+                time.sleep(0)  # let the executor threads run
+
+    def _stamp(self) -> Any:
+        return self.get_clock().now().to_msg()
+
+    def _publish_states(self) -> None:
+        stamp = self._stamp()
+        for arm, pub in self.state_pubs.items():
+            s = self.world.joint_states(arm)
+            msg = JointState()
+            msg.header.stamp = stamp
+            msg.header.frame_id = f"{arm}_base"
+            prefix = arm.split("_")[0]
+            msg.name = self.cell.arms[arm].joint_names + [f"{prefix}_gripper"]
+            msg.position = [float(v) for v in s.positions] + [float(s.gripper_fraction)]
+            msg.velocity = [float(v) for v in s.velocities] + [0.0]
+            msg.effort = [float(v) for v in s.efforts] + [0.0]
+            pub.publish(msg)
+
+    def _part_poses_json(self) -> dict[str, Any]:
+        held = {a.hold_part: name for name, a in self.world.arms.items() if a.hold_part}
+        parts = []
+        for pid, part in self.world.parts.items():
+            parts.append({"id": pid, "index": part.index, "pose": pose_to_json(self.world.part_pose(pid)),
+                          "fastened_to": part.fastened_to, "held_by": held.get(pid)})
+        return {"stamp": time.time(), "sim_time": self.world.sim_time, "parts": parts}
+
+    def _publish_poses(self) -> None:
+        self.pub_poses.publish(self._part_poses_json())
+
+    def _request_frame(self) -> None:
+        """Hand the scene to the render process (or render here when there is none) without blocking physics."""
+        if self.renderer is None:
+            self._publish_camera(None)
+            return
+        with self.lock:
+            state = self.world.scene_state()
+        self._frame_busy.set()
+        self._frame_queue.put(state)
+
+    def _camera_loop(self) -> None:
+        while self._running:
+            state = self._frame_queue.get()
+            if state is None:
+                break
+            try:
+                self._publish_camera(state)
+            except Exception as e:  # noqa: BLE001 - a failed frame is logged, the next one is tried
+                self.get_logger().error(f"camera frame failed: {type(e).__name__}: {e}")
+            finally:
+                self._frame_busy.clear()
+
+    def _publish_camera(self, state: dict[str, Any] | None) -> None:
+        t0 = time.monotonic()
+        if state is None:
+            with self.lock:
+                rgb, depth, seg, K = self.world.render_camera()
+        else:
+            rgb, depth, seg, K = self.renderer.render(state)
+            if self.cell.camera.depth_noise:
+                with self.lock:  # the world's seeded stream: same seed, same noise
+                    depth = self.world.add_depth_noise(depth)
+        self.render_ms = 1e3 * (time.monotonic() - t0)
+        stamp = self._stamp()
+        h, w = depth.shape
+        for pub, arr, enc, bpp in ((self.pub_rgb, rgb, "rgb8", 3), (self.pub_depth, depth, "32FC1", 4),
+                                   (self.pub_seg, seg, "32SC1", 4)):
+            msg = Image()
+            msg.header.stamp = stamp
+            msg.header.frame_id = CAMERA_FRAME
+            msg.height, msg.width, msg.encoding, msg.is_bigendian, msg.step = h, w, enc, 0, w * bpp
+            msg.data = np.ascontiguousarray(arr).tobytes()
+            pub.publish(msg)
+        info = camera_info(K, w, h)
+        info.header.stamp = stamp
+        self.pub_info.publish(info)
+        self.pub_depth_info.publish(info)
+
+    # -- services -------------------------------------------------------------------------------------------
+    def _srv_spawn(self, req: dict[str, Any]) -> dict[str, Any]:
+        ids = [p["id"] for p in req["parts"]]
+        if len(set(ids)) != len(ids):
+            raise JsonServiceError("bad_request", "duplicate part ids in the request")
+        with self.lock:
+            clash = [i for i in ids if i in self.world.parts]
+            if clash:
+                raise JsonServiceError("exists", f"parts already spawned: {clash}")
+            indices = {}
+            try:
+                for p in req["parts"]:
+                    if not Path(p["mesh"]).exists():
+                        raise JsonServiceError("not_found", f"mesh {p['mesh']} not found")
+                    T = pose_from_json(p["pose"])
+                    indices[p["id"]] = self.world.spawn_part(
+                        p["id"], p["mesh"], T, mass=p.get("mass"), friction=p.get("friction"),
+                        static=bool(p.get("static", False)), color=p.get("color"),
+                    )
+            except (ValueError, FileNotFoundError) as e:
+                for pid in indices:  # all or nothing
+                    self.world.remove_part(pid)
+                raise JsonServiceError("bad_request", str(e)) from e
+            except JsonServiceError:
+                for pid in indices:
+                    self.world.remove_part(pid)
+                raise
+        return {"indices": indices}
+
+    def _srv_clear(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        with self.lock:
+            n = len(self.world.parts)
+            self.world.clear()
+        res.success, res.message = True, f"removed {n} parts"
+        return res
+
+    def _srv_reset(self, req: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            with self._cmd_lock:
+                self._pending.clear()
+                self._pending_gripper.clear()
+            self.world.reset(req.get("seed"))
+            self._rtf_window.clear()  # sim time restarts at 0
+        return {"seed": self.world.seed}
+
+    def _srv_fasten(self, req: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            try:
+                self.world.fasten(req["part"], req["to"])
+                pose = self.world.part_pose(req["part"])
+            except (KeyError, ValueError) as e:
+                raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
+        return {"part": req["part"], "to": req["to"], "pose": pose_to_json(pose)}
+
+    def _srv_unfasten(self, req: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            try:
+                self.world.unfasten(req["part"])
+            except (KeyError, ValueError) as e:
+                raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
+        return {"part": req["part"]}
+
+    def _srv_snapshot(self, req: dict[str, Any]) -> dict[str, Any]:
+        import cv2
+
+        path = Path(req["path"])
+        try:
+            if self.renderer is None:
+                with self.lock:
+                    self.world.snapshot_png(path)
+            else:  # render in the render process: physics keeps its pace
+                with self.lock:
+                    state = self.world.scene_state()
+                rgb = self.renderer.render(state)[0]
+                path.parent.mkdir(parents=True, exist_ok=True)
+                if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+                    raise OSError(f"could not write {path}")
+        except OSError as e:
+            raise JsonServiceError("io_error", str(e)) from e
+        return {"path": str(path)}
+
+    def _srv_set_joints(self, req: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            try:
+                self.world.set_joints(req["arm"], req["positions"])
+                if "gripper" in req:
+                    self.world.set_gripper(req["arm"], float(req["gripper"]), teleport=True)
+            except ValueError as e:
+                raise JsonServiceError("bad_request", str(e)) from e
+            with self._cmd_lock:  # a stale streamed command must not pull the arm back
+                self._pending.pop(req["arm"], None)
+        return {"arm": req["arm"]}
+
+    def _srv_status(self, _req: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            win = list(self._rtf_window)
+        rtf = (win[-1][1] - win[0][1]) / (win[-1][0] - win[0][0]) if len(win) > 1 and win[-1][0] > win[0][0] else 0.0
+        with self.lock:
+            held = {name: a.hold_part for name, a in self.world.arms.items() if a.hold_part}
+            parts = list(self.world.parts)
+        return {"sim_time": self.world.sim_time, "wall_time": time.monotonic() - self._t_wall0,
+                "real_time_factor": float(rtf), "physics_hz": self.physics_hz, "real_time": self.real_time,
+                "steps": int(self.world.steps), "overruns": int(self.overruns), "render_ms": float(self.render_ms),
+                "parts": parts, "held": held}
+
+    def health(self) -> tuple[bool, str]:
+        return (self._thread.is_alive(), "stepping" if self._thread.is_alive() else "physics thread died")
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=2.0)
+        self._frame_queue.put(None)
+        self._cam_thread.join(timeout=2.0)
+        if self.renderer is not None:
+            self.renderer.close()
+        with self.lock:
+            self.world.close()
+
+
+def camera_info(K: np.ndarray, width: int, height: int) -> CameraInfo:
+    """CameraInfo of an undistorted pinhole camera (the simulated D435 colour stream)."""
+    info = CameraInfo()
+    info.header.frame_id = CAMERA_FRAME
+    info.width, info.height = int(width), int(height)
+    info.distortion_model = "plumb_bob"
+    info.d = [0.0] * 5
+    info.k = [float(v) for v in K.reshape(-1)]
+    info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    info.p = [float(K[0, 0]), 0.0, float(K[0, 2]), 0.0, 0.0, float(K[1, 1]), float(K[1, 2]), 0.0, 0.0, 0.0, 1.0, 0.0]
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(CellSimNode, args=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

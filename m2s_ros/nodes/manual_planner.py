@@ -1,0 +1,169 @@
+"""Node `manual_planner`: manual + labelled scene -> hierarchical assembly graph.
+
+Service `/manual_planner/plan` (JSON, msg_schemas/plan_request.json) -> msg_schemas/assembly_graph.json.
+Publishes the last graph on `/assembly/graph` (JSON, transient-local) and its drawing on `/assembly/graph_image`
+(sensor_msgs/Image rgb8, transient-local); the PNG is also written under `output_dir`.
+
+Parameters (config/cell.yaml `manual_planner:` section, all optional): `backend` (annotated | recorded | openai,
+default annotated), `datasets` (default ../shared/datasets), `recorded` (recorded replies folder), `model`,
+`base_url`, `max_attempts`, `samples`, `output_dir`, `perception_timeout`.
+"""
+from __future__ import annotations
+
+import base64
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from sensor_msgs.msg import Image as ImageMsg
+
+from m2s_ros.core.graph.data import ItemRecord, load_item
+from m2s_ros.core.graph.graph_png import draw_graph_png
+from m2s_ros.core.graph.planner import (AnnotatedBackend, BackendError, PlannerConfig, PlannerError, ManualPlanner,
+                                        failure_json, folder_inputs, ikea_inputs, make_backend)
+from m2s_ros.core.graph.set_of_marks import png_bytes, read_png
+from m2s_ros.ros.framework import QOS_LATCHED, QOS_SENSOR, JsonServiceError, M2SNode, run_node
+
+
+def _job_fields(path: str) -> dict[str, Any]:
+    """item / backend from a job YAML (ROS params form `<node>: ros__parameters: job: {...}` or a bare mapping)."""
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    job: Any = doc
+    for sect in doc.values() if isinstance(doc, dict) else []:
+        if isinstance(sect, dict) and isinstance(sect.get("ros__parameters", {}).get("job"), dict):
+            job = sect["ros__parameters"]["job"]
+            break
+    if isinstance(job, dict) and isinstance(job.get("job"), dict):
+        job = job["job"]
+    planner = job.get("planner")
+    out = {"item": job.get("item")}
+    if isinstance(planner, str):
+        out["backend"] = planner
+    elif isinstance(planner, dict):
+        out.update({k: planner[k] for k in ("backend", "model", "base_url") if k in planner})
+    return out
+
+
+class ManualPlannerNode(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("manual_planner")
+        self.datasets = Path(self.param("datasets", "../shared/datasets"))
+        self.output_dir = Path(self.param("output_dir", "runs/manual_planner"))
+        self.graph_pub = self.json_publisher("/assembly/graph", "assembly_graph", latched=True)
+        self.image_pub = self.create_publisher(ImageMsg, "/assembly/graph_image", QOS_LATCHED)
+        self._scene_lock = threading.Lock()
+        self._scene: ImageMsg | None = None
+        self.create_subscription(ImageMsg, "/scene/labeled_image", self._on_scene, QOS_SENSOR,
+                                 callback_group=self.cb_group)
+        self._plan_lock = threading.Lock()  # one plan at a time: a VLM call is slow and costs money
+        self.json_service("/manual_planner/plan", "plan_request", self.on_plan)
+
+    def _on_scene(self, msg: ImageMsg) -> None:
+        with self._scene_lock:
+            self._scene = msg
+
+    # -- request handling -----------------------------------------------------------------------------------------
+    def _scene_png(self, req: dict[str, Any]) -> bytes | None:
+        spec = req.get("scene_image") or {}
+        if "path" in spec:
+            try:
+                return Path(spec["path"]).read_bytes()
+            except OSError as e:
+                raise JsonServiceError("bad_request", f"cannot read scene image: {e}") from e
+        if "png_base64" in spec:
+            try:
+                return base64.b64decode(spec["png_base64"], validate=True)
+            except ValueError as e:
+                raise JsonServiceError("bad_request", f"scene_image.png_base64 is not base64: {e}") from e
+        if spec.get("use_perception"):
+            deadline = time.monotonic() + float(self.param("perception_timeout", 5.0))
+            while time.monotonic() < deadline:
+                with self._scene_lock:
+                    msg = self._scene
+                if msg is not None:
+                    arr = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, -1)[:, :, :3]
+                    if msg.encoding.lower().startswith("bgr"):
+                        arr = arr[:, :, ::-1]
+                    return png_bytes(np.ascontiguousarray(arr))
+                time.sleep(0.05)
+            raise JsonServiceError("no_scene", "no /scene/labeled_image received")
+        return None
+
+    def on_plan(self, req: dict[str, Any]) -> dict[str, Any]:
+        fields = dict(req)
+        if "job" in req:
+            try:
+                fields = {**_job_fields(req["job"]), **{k: v for k, v in req.items() if k != "job"}}
+            except (OSError, yaml.YAMLError, AttributeError) as e:
+                raise JsonServiceError("bad_request", f"cannot read job {req['job']}: {e}") from e
+        item = fields.get("item")
+        if not item:
+            raise JsonServiceError("bad_request", "the request (or its job) names no item")
+        dataset = Path(fields.get("dataset") or self.datasets / "ikea_manual")
+        try:
+            rec: ItemRecord = load_item(str(item), dataset)
+        except (OSError, ValueError, KeyError) as e:
+            raise JsonServiceError("unknown_item", str(e)) from e
+        kind = fields.get("backend") or self.param("backend", "annotated")
+        try:
+            backend = make_backend(kind, root=fields.get("recorded") or self.param("recorded"),
+                                   datasets=str(self.datasets),
+                                   model=fields.get("model") or self.param("model"),
+                                   base_url=fields.get("base_url") or self.param("base_url"))
+        except (BackendError, ValueError) as e:
+            raise JsonServiceError("backend_unavailable", str(e)) from e
+        if isinstance(backend, AnnotatedBackend):
+            backend.register(rec)
+        cfg = PlannerConfig(max_attempts=int(fields.get("max_attempts", self.param("max_attempts", 3))),
+                            samples=int(fields.get("samples", self.param("samples", 1))))
+        scene = self._scene_png(req)
+        with self._plan_lock:
+            if rec.source == "ikea_manual":
+                inputs = ikea_inputs(rec, with_images=backend.wants_images and scene is None, dataset_dir=dataset)
+            else:
+                inputs = folder_inputs(rec, Path(str(item)), with_images=backend.wants_images)
+            if scene is not None:
+                inputs.scene_image = scene
+            try:
+                result = ManualPlanner(backend, cfg).plan(inputs)
+            except PlannerError as e:
+                self.get_logger().warning(f"plan for {rec.ref} failed: {e}")
+                return failure_json(rec.ref, e)
+        out = result.to_json(rec.ref)
+        png = draw_graph_png(result.tree, {p["id"]: p["name"] for p in result.parts}, out["equivalence"],
+                             title=f"{rec.ref} ({out['provenance']['backend']}"
+                                   f"{', oracle' if out['provenance']['oracle'] else ''})")
+        try:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+            path = self.output_dir / (rec.ref.replace("/", "_") + "_graph.png")
+            path.write_bytes(png)
+            out["image"] = str(path)
+        except OSError as e:
+            self.get_logger().warning(f"could not write the graph PNG: {e}")
+        if req.get("publish", True):
+            self.graph_pub.publish(out)
+            self._publish_png(png)
+        return out
+
+    def _publish_png(self, png: bytes) -> None:
+        rgb = read_png(png)
+        msg = ImageMsg()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = "assembly_graph"
+        msg.height, msg.width = int(rgb.shape[0]), int(rgb.shape[1])
+        msg.encoding = "rgb8"
+        msg.step = 3 * msg.width
+        msg.data = rgb.tobytes()
+        self.image_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(ManualPlannerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

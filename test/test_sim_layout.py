@@ -1,0 +1,90 @@
+"""Random part layouts (m2s_ros.core.sim.layout): stable, on the table, apart, reachable, base part centred."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from m2s_ros.core.cell_config import CellConfig
+from m2s_ros.core.geometry import transform_points
+from m2s_ros.core.sim.layout import random_layout
+from m2s_ros.core.sim.world import CellWorld
+
+
+@pytest.fixture(scope="module")
+def cell() -> CellConfig:
+    return CellConfig.load()
+
+
+@pytest.fixture(scope="module")
+def small_table() -> dict[str, trimesh.Trimesh]:
+    """A small table in its assembled frame: a top on four legs (the top is the base part)."""
+    top = trimesh.creation.box([0.24, 0.16, 0.02])
+    top.apply_translation([0, 0, 0.17])
+    meshes = {"top": top}
+    for i, (x, y) in enumerate([(-0.1, -0.06), (0.1, -0.06), (-0.1, 0.06), (0.1, 0.06)]):
+        leg = trimesh.creation.box([0.025, 0.025, 0.16])
+        leg.apply_translation([x, y, 0.08])
+        meshes[f"leg{i}"] = leg
+    return meshes
+
+
+def _footprints(layout, meshes):
+    out = {}
+    for pid, T in layout.items():
+        pts = transform_points(T, np.asarray(meshes[pid].vertices))
+        out[pid] = (pts[:, :2].min(axis=0), pts[:, :2].max(axis=0), pts[:, 2].min())
+    return out
+
+
+def test_layout_on_table_apart_and_deterministic(cell, small_table):
+    a = random_layout(small_table, cell, seed=5, base_part="top")
+    b = random_layout(small_table, cell, seed=5, base_part="top")
+    c = random_layout(small_table, cell, seed=6, base_part="top")
+    for pid in a:
+        np.testing.assert_array_equal(a[pid], b[pid])
+    assert any(not np.allclose(a[p], c[p]) for p in a)
+    fp = _footprints(a, small_table)
+    half = cell.table_size[:2] / 2
+    for pid, (lo, hi, zmin) in fp.items():
+        assert zmin == pytest.approx(0.0, abs=1e-9)  # resting on the table top
+        assert np.all(lo >= -half) and np.all(hi <= half)
+        np.testing.assert_allclose(np.linalg.det(a[pid][:3, :3]), 1.0, atol=1e-9)
+    ids = list(fp)
+    for i in range(len(ids)):
+        for j in range(i + 1, len(ids)):
+            (alo, ahi, _), (blo, bhi, _) = fp[ids[i]], fp[ids[j]]
+            assert not (np.all(alo < bhi) and np.all(blo < ahi)), f"{ids[i]} overlaps {ids[j]}"
+
+
+def test_base_part_central_in_assembled_pose_resting_on_it(cell, small_table):
+    layout = random_layout(small_table, cell, seed=1, base_part="top")
+    T = layout["top"]
+    assert np.linalg.norm(T[:2, 3]) < 0.05  # near the centre
+    # upside down: the item's assembled pose that rests on the top, so the legs go in above it
+    item = {pid: transform_points(T, np.asarray(m.vertices)) for pid, m in small_table.items()}
+    assert item["top"][:, 2].min() == pytest.approx(0.0, abs=1e-9)
+    assert all(item[f"leg{i}"][:, 2].min() > 0.015 for i in range(4))
+    # parts reachable by both arms where they fit (centres within the top-down reach of both bases)
+    reach = [max(np.linalg.norm(layout[p][:2, 3] - a.base[:2, 3]) for a in cell.arms.values()) for p in layout]
+    assert min(reach) < 0.7
+
+
+def test_layout_is_physically_stable(cell, small_table, tmp_path):
+    layout = random_layout(small_table, cell, seed=2, base_part="top")
+    paths = {}
+    for pid, m in small_table.items():
+        paths[pid] = tmp_path / f"{pid}.obj"
+        m.export(paths[pid])
+    with CellWorld(cell, cache_dir=tmp_path / "cache") as w:
+        for pid, T in layout.items():
+            w.spawn_part(pid, paths[pid], T)
+        w.step(240)
+        for pid, T in layout.items():
+            assert np.linalg.norm(w.part_pose(pid)[:3, 3] - T[:3, 3]) < 0.01, pid
+
+
+def test_layout_refuses_what_cannot_fit(cell):
+    huge = {f"p{i}": trimesh.creation.box([0.5, 0.5, 0.05]) for i in range(4)}
+    with pytest.raises(ValueError, match="could not place"):
+        random_layout(huge, cell, seed=0, max_tries=50)

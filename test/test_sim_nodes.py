@@ -1,0 +1,144 @@
+"""cell_sim and both arm drivers as ROS processes (one bring-up for the module): topics, services, refusals."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+pytestmark = pytest.mark.integration
+
+rclpy = pytest.importorskip("rclpy")
+
+from sensor_msgs.msg import CameraInfo, Image, JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from m2s_ros.core.cell_config import CellConfig  # noqa: E402
+from m2s_ros.core.geometry import make_pose, pose_from_json, pose_to_json  # noqa: E402
+from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError  # noqa: E402
+from m2s_ros.ros.testing import running_cell  # noqa: E402
+
+CELL = CellConfig.load()
+DOMAIN = 36
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    with running_cell(nodes=["cell_sim", "left_arm_driver", "right_arm_driver"], domain_id=DOMAIN,
+                      run_dir=run_dir) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def box(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mesh") / "box.obj"
+    trimesh.creation.box([0.03, 0.03, 0.03]).export(path)
+    return str(path)
+
+
+def traj(arm: str, q0, q1, T: float = 1.0) -> dict:
+    names = CELL.arms[arm].joint_names
+    ts = np.linspace(0, T, 11)
+    s = (1 - np.cos(np.pi * ts / T)) / 2
+    ds = np.pi / (2 * T) * np.sin(np.pi * ts / T)
+    pts = [{"positions": (q0 + si * (q1 - q0)).tolist(), "velocities": (dsi * (q1 - q0)).tolist(),
+            "time_from_start": float(t)} for t, si, dsi in zip(ts, s, ds)]
+    return {"schema": "joint_trajectory", "joint_names": names, "points": pts}
+
+
+def joints(cell, arm: str) -> np.ndarray:
+    m = cell.wait_for_message(f"/{arm}/joint_states", JointState, 5.0)
+    assert m is not None
+    return np.array(m.position[:6])
+
+
+def test_joint_states_rate_and_names(cell):
+    got = []
+    sub = cell.node.create_subscription(JointState, "/left_arm/joint_states", lambda m: got.append(time.monotonic()), 10)
+    t_end = time.monotonic() + 5.0
+    while not got and time.monotonic() < t_end:  # discovery first
+        time.sleep(0.02)
+    time.sleep(2.0)
+    cell.node.destroy_subscription(sub)
+    span = got[-1] - got[0]
+    assert (len(got) - 1) / span >= 45  # >= 50 Hz nominal (60), some slack for a loaded machine
+    m = cell.wait_for_message("/right_arm/joint_states", JointState, 5.0)
+    assert list(m.name) == [f"right_joint{i}" for i in range(1, 7)] + ["right_gripper"]
+
+
+def test_execute_both_arms_and_status(cell):
+    for arm in ("left_arm", "right_arm"):
+        q0 = joints(cell, arm)
+        q1 = CELL.arms[arm].home + np.array([0.3, 0.2, -0.2, 0.2, -0.2, 0.4])
+        r = cell.call_json(f"/{arm}/execute", {"trajectory": traj(arm, q0, q1)}, timeout=20)
+        assert r["final_error"] < 0.01
+        np.testing.assert_allclose(joints(cell, arm), q1, atol=0.01)
+        st = cell.wait_for_message(f"/{arm}/status", String, 5.0, qos=QOS_LATCHED)
+        st = json.loads(st.data)
+        assert st["schema"] == "arm_status" and st["state"] in ("idle", "moving") and st["arm"] == arm
+
+
+def test_refusals_keep_nodes_up(cell):
+    q0 = joints(cell, "left_arm")
+    bad = traj("left_arm", q0, q0 + np.array([0, 0, 1.0, 0, 0, 0]))  # joint 3 beyond 0.19 rad
+    with pytest.raises(JsonServiceError) as e:
+        cell.call_json("/left_arm/execute", {"trajectory": bad})
+    assert e.value.code == "trajectory_position_limit"
+    r = cell.call_json_raw("/left_arm/execute", "{broken")
+    assert r["ok"] is False and r["error"]["code"] == "bad_request"
+    np.testing.assert_allclose(joints(cell, "left_arm"), q0, atol=2e-3)  # nothing moved
+    assert cell.call_trigger("/left_arm_driver/health")[0]
+
+
+def test_stop_and_gripper(cell):
+    ok, msg = cell.call_trigger("/right_arm/stop")
+    assert ok and "ms" in msg
+    ok, msg = cell.call_setbool("/right_arm/gripper", True, timeout=5)
+    assert ok
+    m = cell.wait_for_message("/right_arm/joint_states", JointState, 5.0)
+    assert m.position[6] > 0.8 * CELL.limits.gripper_closed
+    assert cell.call_setbool("/right_arm/gripper", False, timeout=5)[0]
+
+
+def test_spawn_fasten_poses_camera_snapshot(cell, box, tmp_path):
+    T = make_pose([0.0, 0.1, 0.0155])
+    r = cell.call_json("/sim/spawn", {"parts": [{"id": "a", "mesh": box, "pose": pose_to_json(T)},
+                                                {"id": "b", "mesh": box, "pose": pose_to_json(make_pose([0.0, 0.1, 0.5]))}]})
+    assert r["indices"] == {"a": 0, "b": 1}
+    T_b = pose_from_json(cell.call_json("/sim/fasten", {"part": "b", "to": "a"})["pose"])
+    assert T_b[2, 3] > 0.1  # still in the air when fastened
+    with pytest.raises(JsonServiceError):
+        cell.call_json("/sim/fasten", {"part": "zz", "to": "a"})
+    time.sleep(0.5)
+    m = cell.wait_for_message("/sim/part_poses", String, 5.0)
+    poses = {p["id"]: p for p in json.loads(m.data)["parts"]}
+    assert poses["b"]["fastened_to"] == "a"
+    np.testing.assert_allclose(pose_from_json(poses["b"]["pose"])[:3, 3], T_b[:3, 3], atol=0.01)  # held up there
+    cell.call_json("/sim/unfasten", {"part": "b"})
+    img = cell.wait_for_message("/camera/depth/image_raw", Image, 5.0)
+    assert img.encoding == "32FC1" and (img.width, img.height) == (CELL.camera.width, CELL.camera.height)
+    depth = np.frombuffer(bytes(img.data), np.float32).reshape(img.height, img.width)
+    assert 0.8 < float(np.median(depth[depth > 0])) < 2.0  # metres
+    info = cell.wait_for_message("/camera/color/camera_info", CameraInfo, 5.0)
+    assert info.k[0] == CELL.camera.fx
+    out = tmp_path / "snap.png"
+    cell.call_json("/sim/snapshot", {"path": str(out)})
+    assert out.stat().st_size > 1000
+    ok, _ = cell.call_trigger("/sim/clear")
+    assert ok and cell.call_json("/sim/status", {})["parts"] == []
+
+
+def test_set_joints_and_reset(cell):
+    q = CELL.arms["left_arm"].home + 0.1
+    cell.call_json("/sim/set_joints", {"arm": "left_arm", "positions": q.tolist()})
+    time.sleep(0.2)
+    np.testing.assert_allclose(joints(cell, "left_arm"), q, atol=5e-3)
+    r = cell.call_json("/sim/reset", {"seed": 3})
+    assert r["seed"] == 3
+    time.sleep(0.2)
+    np.testing.assert_allclose(joints(cell, "left_arm"), CELL.arms["left_arm"].home, atol=5e-3)
+    st = cell.call_json("/sim/status", {})
+    assert st["real_time_factor"] > 0.3
