@@ -67,3 +67,32 @@ right_arm_driver:
     control_hz: 100.0
     state_hz: 60.0
     xarm_ip: 192.168.1.201
+
+motion_planner:
+  ros__parameters:
+    marker_frame: world
+    motion_expiry_s: 1.0                  # a planned motion stays an obstacle this long after its expected end
+    planning:
+      checker: coal                       # coal (pinocchio + coal) | pybullet (comparison)
+      rrt:
+        range: 0.6                        # rad, RRT-Connect step
+        resolution: 0.01                  # rad between validity checks along an edge
+        verify_resolution: 0.004          # rad, re-check of every returned path
+        time_limit: 1.0                   # s
+        simplify: true
+        simplify_time: 0.02               # s of OMPL simplification after the greedy shortcut
+      grasps:
+        stick_ratio: 3.0                  # longest / middle extent above this: a stick
+        board_thickness: 0.05             # thinnest extent below this: a board
+        edge_depth: 0.03                  # m, tool point inside a board's edge
+        max_width: 0.080                  # m, the gripper opens to ~85 mm
+        approach_distance: 0.10           # m, pre-grasp back along the approach
+        lift_distance: 0.10               # m
+        table_clearance: 0.004            # m
+      trajectory_dt: 0.02                 # s between trajectory points
+      speed_scale: 1.0                    # fraction of the velocity limits (accelerations scale with its square)
+      cartesian_step: 0.005               # m between IK points on straight tool motions
+      max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
+      preplace_distance: 0.08             # m before the target, against the insertion direction
+      max_grasp_candidates: 4
+      ik_seeds: 8

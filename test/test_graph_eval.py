@@ -91,11 +91,13 @@ def test_geo_cluster_builds_a_valid_deeper_tree() -> None:
 
 
 @have_data
-def test_equivalence_from_meshes_matches_the_data_set() -> None:
-    rec = load_item("Table/bjorkudden", IKEA)  # legs 6 and 7 are identical
+def test_equivalence_from_meshes() -> None:
+    # BEKVAM step stool: the two side frames (0, 1) and two of the steps (5, 6) have identical meshes. (The data
+    # set's own relation, a human annotation, says 2 ~ 3 instead; the metrics use the data set's relation.)
+    rec = load_item("Chair/bekvam_3017", IKEA)
     desc = {p: (s.invariants() if (s := load_shape(rec.mesh_path(p))) else None) for p in range(rec.parts_ct)}
     groups = equivalence_from_descriptors(desc)
-    assert [6, 7] in groups
+    assert [g for g in groups if len(g) > 1] == [[0, 1], [5, 6]]
 
 
 def test_set_of_marks_draws_white_digits_on_black_boxes() -> None:
@@ -130,3 +132,25 @@ def test_graph_png() -> None:
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     img = read_png(png)
     assert img.shape[0] > 100 and img.shape[1] > 100
+
+
+@have_data
+def test_eval_vlm_method_against_a_loopback_endpoint(monkeypatch, capsys) -> None:
+    from test_graph_planner import ChatServer
+
+    srv = ChatServer()
+    try:
+        monkeypatch.setenv("OPENAI_API_KEY", "loopback-key")
+        srv.script = [("ok", '[{"name": "seat frame", "label": 0}, {"name": "leg frame", "label": 1}]'),
+                      ("ok", "[]"), ("ok", "Step 1: the leg frame 1 goes under the seat frame 0. Plan: 0, 1"),
+                      ("ok", "[0, 1]")]
+        rc = graph_eval.main(["--dataset", str(IKEA), "--method", "vlm", "--base-url", srv.base_url,
+                              "--model", "loopback", "--items", "Chair/tobias", "--json"])
+        assert rc == 0
+        j = _last_json(capsys.readouterr().out)
+        assert j["items"] == 1 and j["success_rate"]["average"] == 100.0
+        first = srv.requests[0]["messages"][1]["content"]
+        assert sum(1 for p in first if p["type"] == "image_url") == 2  # rendered, marked scene + manual cover
+        assert sum(1 for p in srv.requests[2]["messages"][1]["content"] if p["type"] == "image_url") >= 2
+    finally:
+        srv.close()

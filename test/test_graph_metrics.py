@@ -3,7 +3,6 @@ IKEA-Manual data set scored well under a second."""
 from __future__ import annotations
 
 import itertools
-import json
 import random
 import time
 from collections import Counter
@@ -15,7 +14,7 @@ from hypothesis import strategies as st
 
 from m2s_ros.core.graph.data import load_ikea
 from m2s_ros.core.graph.metrics import bucket_of, score_item, summarise
-from m2s_ros.core.graph.tree import inner_nodes, leaves, relabel, tree_from_steps
+from m2s_ros.core.graph.tree import canonical, inner_nodes, leaves, relabel
 
 from test_graph_tree import random_tree
 
@@ -106,7 +105,6 @@ def _brute(pred, gt, n, groups):
         return out
 
     g_s, g_h = keyed(gt, False), keyed(gt, True)
-    from m2s_ros.core.graph.tree import canonical
     for choice in itertools.product(*perms_per_group):
         sigma = {a: b for g, p in zip(groups, choice) for a, b in zip(g, p)}
         t = relabel(pred, sigma)

@@ -207,3 +207,23 @@ def test_scene_state_mirror_renders_the_same(world, box_mesh, cell):
         rgb2, depth2, seg2, _ = mirror.render_camera(noise=False)
     assert np.mean(np.abs(depth2 - depth) > 1e-3) < 1e-3
     np.testing.assert_array_equal(seg2, seg)
+
+
+def test_fastened_subassembly_has_no_inner_contacts(world, box_mesh):
+    world.spawn_part("a", box_mesh, make_pose([0.0, 0.0, 0.0155]))
+    world.spawn_part("b", box_mesh, make_pose([0.025, 0.0, 0.0155]))  # overlaps a by 5 mm, as joined parts may
+    world.spawn_part("c", box_mesh, make_pose([0.0, 0.0, 0.04]))  # overlaps a and b from above
+    world.fasten("b", "a")
+    world.fasten("c", "b")
+    with pytest.raises(ValueError, match="already joined"):
+        world.fasten("a", "c")
+    assert world.fastened_group("a") == {"a", "b", "c"}
+    p.performCollisionDetection(physicsClientId=world.client)
+    uids = {k: world.parts[k].uid for k in "abc"}
+    for x, y in (("a", "b"), ("a", "c"), ("b", "c")):
+        assert not p.getContactPoints(uids[x], uids[y], physicsClientId=world.client)
+    world.step(120)  # joined and overlapping, yet nothing flies apart
+    assert np.linalg.norm(world.part_pose("c")[:3, 3] - [0.0, 0.0, 0.04]) < 5e-3
+    world.unfasten("c")
+    p.performCollisionDetection(physicsClientId=world.client)
+    assert p.getContactPoints(uids["a"], uids["c"], physicsClientId=world.client)  # collide again once apart

@@ -12,12 +12,12 @@ model:
   variant: no_permutation
   image_size: 128
   n_points: 512
-  width_mult: 1.0
+  width_mult: 0.5             # MobileNetV2 at half width: the CPU-sized configuration
   aspp_channels: 128
   d_model: 256
   n_layers: 3
   n_heads: 8
-loss: {rot: 1.0, trans: 1.0, chamfer: 1.0, point_mse: 20.0, equiv: 0.1, permute: false}
+loss: {rot: 1.0, trans: 1.0, chamfer: 1.0, point_mse: 20.0, equiv: 0.1, chamfer_points: 128, permute: false}
 train:
   batch_size: 16
   lr: 1.0e-3

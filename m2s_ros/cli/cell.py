@@ -75,6 +75,10 @@ def cmd_down(a: argparse.Namespace) -> int:
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
+            gone = True
+        else:
+            gone = not pid_file.exists()  # `up` removes it last; its zombie may linger until its parent reaps it
+        if gone:
             print("m2s-cell: stopped")
             return 0
         time.sleep(0.1)

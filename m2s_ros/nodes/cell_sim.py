@@ -23,7 +23,7 @@ from std_srvs.srv import Trigger
 
 from m2s_ros.core.drivers.sim import sim_topics
 from m2s_ros.core.geometry import pose_from_json, pose_to_json
-from m2s_ros.core.sim.world import CellWorld
+from m2s_ros.core.sim.world import CellWorld, collision_mesh
 from m2s_ros.ros.framework import QOS_DEFAULT, JsonServiceError, M2SNode, run_node
 
 # Reliable publishers match both reliable and best-effort subscribers (ros2 CLI habits, RealSense default).
@@ -241,6 +241,10 @@ class CellSimNode(M2SNode):
         ids = [p["id"] for p in req["parts"]]
         if len(set(ids)) != len(ids):
             raise JsonServiceError("bad_request", "duplicate part ids in the request")
+        for p in req["parts"]:  # decompose (slow, cached) before taking the physics lock
+            if not Path(p["mesh"]).exists():
+                raise JsonServiceError("not_found", f"mesh {p['mesh']} not found")
+            collision_mesh(p["mesh"], self.world.cache_dir)
         with self.lock:
             clash = [i for i in ids if i in self.world.parts]
             if clash:

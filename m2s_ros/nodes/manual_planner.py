@@ -20,12 +20,18 @@ import numpy as np
 import yaml
 from sensor_msgs.msg import Image as ImageMsg
 
+from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.graph.data import ItemRecord, load_item
 from m2s_ros.core.graph.graph_png import draw_graph_png
 from m2s_ros.core.graph.planner import (AnnotatedBackend, BackendError, PlannerConfig, PlannerError, ManualPlanner,
                                         failure_json, folder_inputs, ikea_inputs, make_backend)
 from m2s_ros.core.graph.set_of_marks import png_bytes, read_png
 from m2s_ros.ros.framework import QOS_LATCHED, QOS_SENSOR, JsonServiceError, M2SNode, run_node
+
+
+def _from_root(path: str) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else REPO_ROOT / p
 
 
 def _job_fields(path: str) -> dict[str, Any]:
@@ -51,8 +57,9 @@ def _job_fields(path: str) -> dict[str, Any]:
 class ManualPlannerNode(M2SNode):
     def __init__(self) -> None:
         super().__init__("manual_planner")
-        self.datasets = Path(self.param("datasets", "../shared/datasets"))
-        self.output_dir = Path(self.param("output_dir", "runs/manual_planner"))
+        # Relative paths are relative to the repository root (where the orchestrator runs nodes).
+        self.datasets = _from_root(self.param("datasets", "../shared/datasets"))
+        self.output_dir = _from_root(self.param("output_dir", "runs/manual_planner"))
         self.graph_pub = self.json_publisher("/assembly/graph", "assembly_graph", latched=True)
         self.image_pub = self.create_publisher(ImageMsg, "/assembly/graph_image", QOS_LATCHED)
         self._scene_lock = threading.Lock()

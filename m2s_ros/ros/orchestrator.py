@@ -20,6 +20,7 @@ from pathlib import Path
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from m2s_ros.core.cell_config import REPO_ROOT, default_config_path
@@ -151,7 +152,8 @@ class Orchestrator:
     def _probe_node(self):
         if self._probe is None:
             self._ctx = Context()
-            rclpy.init(context=self._ctx, domain_id=self.domain_id)
+            # no rclpy signal handlers: Ctrl-C/SIGTERM belong to the supervisor, which stops nodes in order
+            rclpy.init(context=self._ctx, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
             self._probe = rclpy.create_node("m2s_orchestrator_probe", context=self._ctx)
             self._exec = SingleThreadedExecutor(context=self._ctx)
             self._exec.add_node(self._probe)

@@ -225,10 +225,12 @@ def _chair(b: _Builder) -> tuple[list, dict]:
         k2, r2 = _stick_proto(b, 2 * x - a_at + 2 * EMBED, s, rnd, "x")
         extra.append(b.add("front_stretcher", k2, _T((0, yf, zs + s * 1.3), r2)))
         b.connect(extra[0], *front)
-    if b.rng.random() < 0.5:
+    if extra and b.rng.random() < 0.5:  # front frame (legs + front stretcher), back frame, then join
         tree = [[rear[0], rear[1], *slats], [front[0], front[1], *extra], *sides, seat]
-    else:
+    elif extra:
         tree = [[[rear[0], rear[1], *slats], seat], [front[0], front[1], *extra, *sides]]
+    else:  # without a front stretcher the front legs only meet through the seat and the side stretchers
+        tree = [[[rear[0], rear[1], *slats], seat], front[0], front[1], *sides]
     return tree, {"seat_height": h, "leg_style": style, "back_slats": len(slats)}
 
 

@@ -3,8 +3,8 @@
 * SingleStep: one root whose children are all parts.
 * GeoCluster: repeatedly joins the components whose shapes are most alike into one step, building a deeper tree.
   The original extracts features with a pre-trained DGCNN; no such weights are reachable here, so this version
-  uses the hand-made descriptors of :mod:`shape` (log area, volume, principal extents and a D2 histogram), and
-  its output says so.
+  uses the hand-made descriptors of :mod:`shape` (log area, principal spreads and extents, a D2 histogram), and
+  its output says so. Its thresholds were set by hand, not tuned on the benchmark.
 """
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ from .tree import Nested
 
 log = logging.getLogger(__name__)
 
-GEO_CLUSTER_NOTE = ("GeoCluster with hand-made shape descriptors (log area, volume, principal extents, D2 "
-                    "histogram) in place of the original's pre-trained DGCNN features, which are not available here")
+GEO_CLUSTER_NOTE = ("GeoCluster with hand-made shape descriptors (log area, principal spreads and extents, D2 "
+                    "histogram) in place of the original's pre-trained DGCNN features, which are not available here; "
+                    "parts without a mesh join only at the root")
 
 
 def single_step(part_ids: Sequence[int]) -> Nested:

@@ -13,8 +13,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 from .tree import Nested, leaves  # noqa: E402
 
 
-def _layout(tree: Nested) -> tuple[dict[int, tuple[float, float]], list[tuple[tuple[float, float], tuple[float, float]]],
-                                   list[tuple[float, float, int]], int]:
+Point = tuple[float, float]
+
+
+def _layout(tree: Nested) -> tuple[dict[int, Point], list[tuple[Point, Point]], list[tuple[float, float, int]], int]:
     """Positions: leaves on a row in written order, inner nodes above the mean of their children."""
     leaf_xy: dict[int, tuple[float, float]] = {}
     edges: list[tuple[tuple[float, float], tuple[float, float]]] = []

@@ -30,8 +30,7 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 from .data import ItemRecord
 from .parse import ParseError, PartEntry, parse_part_list, parse_roles, parse_tree
-from .tree import (AssemblyGraph, Nested, TreeError, canonical, equivalence_from_names, to_nested,
-                   tree_from_steps)
+from .tree import AssemblyGraph, Nested, TreeError, canonical, equivalence_from_names, tree_from_steps
 
 log = logging.getLogger(__name__)
 
@@ -538,4 +537,4 @@ def failure_json(item: str, err: PlannerError) -> dict[str, Any]:
 
 __all__ = ["PlannerError", "BackendError", "Image", "Message", "VLMRequest", "VLMBackend", "OpenAIBackend",
            "RecordedBackend", "AnnotatedBackend", "make_backend", "PlannerConfig", "PlanInputs", "PlanResult",
-           "ManualPlanner", "ikea_inputs", "plan_ikea_item", "render_pdf_pages", "failure_json", "to_nested"]
+           "ManualPlanner", "ikea_inputs", "plan_ikea_item", "render_pdf_pages", "failure_json", "folder_inputs"]

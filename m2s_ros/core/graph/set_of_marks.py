@@ -65,15 +65,20 @@ def _render_part(v: np.ndarray, t: np.ndarray, size: int) -> tuple[np.ndarray, n
     tri = xy[t]
     n = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-    shade = (90 + 140 * np.abs(n @ np.array([0.3, -0.4, 0.87]))).astype(int)
+    shade = (70 + 120 * np.abs(n @ np.array([0.3, -0.4, 0.87]))).astype(int)
     order = np.argsort(p[t].mean(axis=1)[:, 2])  # painter's order: far first
     img = np.full((size, size, 3), 255, np.uint8)
     mask = np.zeros((size, size), np.uint8)
     pts = np.round(tri * 4).astype(np.int32)  # 2 bits of sub-pixel precision
+    for k in range(len(pts)):  # one call per facet: fillPoly of overlapping polygons leaves even-odd holes
+        cv2.fillConvexPoly(mask, pts[k], 1, lineType=cv2.LINE_8, shift=2)
+    img[mask.astype(bool)] = (120, 120, 120)  # base tone under the facets hides seams between triangles
     for k in order:
         g = int(shade[k])
         cv2.fillConvexPoly(img, pts[k], (g, g, g), lineType=cv2.LINE_8, shift=2)
-    cv2.fillPoly(mask, list(pts), 1, shift=2)
+    # outline so that thin parts stay visible against the white table
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(img, contours, -1, (40, 40, 40), 1)
     return img, mask.astype(bool)
 
 

@@ -55,10 +55,9 @@ class Shape:
         return np.concatenate([[self.area], spread, ext])
 
     def features(self) -> np.ndarray:
-        """Similarity features: log sizes plus a scale-free D2 distance histogram."""
-        ext = principal_extents(self.points)
-        logs = np.log(np.maximum(np.concatenate([[self.area, self.volume + 1e-9], ext]), 1e-9))
-        return np.concatenate([logs, d2_histogram(self.points)])
+        """Similarity features: log area, log principal spreads and extents, and a scale-free D2 histogram."""
+        inv = self.invariants()
+        return np.concatenate([np.log(np.maximum(inv, 1e-6)), d2_histogram(self.points)])
 
 
 def principal_extents(points: np.ndarray) -> np.ndarray:
@@ -105,8 +104,7 @@ def _surface_moments(v: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
     a, b, c = a - centroid, b - centroid, c - centroid
     s = a + b + c
     # integral of x x^T over a triangle = area/12 * (sum_i v_i v_i^T + s s^T)
-    m = np.einsum("t,ti,tj->ij", tri_area, a, a) + np.einsum("t,ti,tj->ij", tri_area, b, b) \
-        + np.einsum("t,ti,tj->ij", tri_area, c, c) + np.einsum("t,ti,tj->ij", tri_area, s, s)
+    m = sum((x * tri_area[:, None]).T @ x for x in (a, b, c, s))
     cov = m / (12.0 * total)
     w, vec = np.linalg.eigh(cov)
     order = np.argsort(w)[::-1]
@@ -126,8 +124,14 @@ def load_shape(path: str | Path | None) -> Shape | None:
 
 
 def merge_shapes(shapes: list[Shape]) -> Shape:
-    """Union of parts (a subassembly): samples concatenated and subsampled, sizes added."""
+    """Union of parts (a subassembly): samples concatenated and subsampled, sizes added; its spreads and extents
+    are estimated from the samples (area-weighted, so the estimate follows the surface)."""
     pts = np.concatenate([s.points for s in shapes])
     if len(pts) > 2048:
         pts = pts[np.random.default_rng(0).choice(len(pts), 2048, replace=False)]
-    return Shape(points=pts, area=sum(s.area for s in shapes), volume=sum(s.volume for s in shapes))
+    c = pts - pts.mean(axis=0)
+    w, vec = np.linalg.eigh(c.T @ c / len(c))
+    order = np.argsort(w)[::-1]
+    proj = c @ vec[:, order]
+    return Shape(points=pts, area=sum(s.area for s in shapes), volume=sum(s.volume for s in shapes),
+                 spread=np.sqrt(np.maximum(w[order], 0.0)), extents=proj.max(axis=0) - proj.min(axis=0))

@@ -58,6 +58,7 @@ class PoseEstimator:
         if not path.is_file():
             raise FileNotFoundError(f"pose checkpoint not found: {path}")
         model, ckpt = load_model(path, device)
+        ckpt.setdefault("meta", {})["path"] = str(path)
         log.info("loaded %s (%s, variant %s)", path, ckpt.get("dtype"), model.cfg.variant)
         return cls(model, ckpt, device)
 

@@ -32,7 +32,7 @@ class ModelConfig:
     variant: str = "ours"
     image_size: int = 128              # square input; other sizes are resized (area) before the encoder
     n_points: int = 512                # points per component cloud
-    width_mult: float = 1.0            # MobileNetV2 width multiplier
+    width_mult: float = 0.5            # MobileNetV2 width multiplier (0.5: the CPU-sized configuration)
     aspp_channels: int = 128           # mean + max of 128 channels = the 256-d image vector
     aspp_rates: tuple[int, ...] = (2, 4, 6)
     output_stride: int = 16
@@ -113,6 +113,8 @@ class PoseNet(nn.Module):
         if self.uses_image:
             self.image_encoder = ImageEncoder(1, cfg.width_mult, cfg.aspp_channels, cfg.aspp_rates, d,
                                               cfg.output_stride)
+            # channels-last convolutions: measured about 25% faster on this CPU
+            self.image_encoder.to(memory_format=torch.channels_last)
         self.point_encoder = PointEncoder(d, cfg.sa1, cfg.sa2, cfg.point_widths1, cfg.point_widths2,
                                           cfg.point_widths3, cfg.point_scale)
         self.instance_embedding = nn.Embedding(cfg.max_instances, d)
@@ -143,7 +145,7 @@ class PoseNet(nn.Module):
         rank = instance_rank(equiv, mask).clamp(max=self.cfg.max_instances - 1)
         comp = comp + self.instance_embedding(rank) * mask[..., None]
 
-        img = self.image_encoder(image) if self.uses_image else None
+        img = self.image_encoder(image.contiguous(memory_format=torch.channels_last)) if self.uses_image else None
         if self.cfg.variant == "mean_max":
             m = mask[..., None].to(comp.dtype)
             mean = (comp * m).sum(1) / m.sum(1).clamp(min=1.0)

@@ -257,6 +257,10 @@ def _load_data(cfg: dict[str, Any]) -> tuple[list[StepSample], list[StepSample]]
 def train_from_config(cfg: dict[str, Any], resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Train per cfg; returns the run's meta (step, time, validation metrics, export path)."""
     torch.set_num_threads(int(cfg["train"]["threads"]))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set in this process
+        pass
     _seed_all(int(cfg["seed"]))
     out_dir = Path(cfg["out"]["dir"])
     out_dir.mkdir(parents=True, exist_ok=True)

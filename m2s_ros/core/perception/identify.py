@@ -48,7 +48,7 @@ class IdentifyParams:
     min_unknown_points: int = 150
     min_unknown_extent_m: float = 0.02
     global_registration: str = "auto"  # "auto" (when PCA hypotheses fail), "always", "never"
-    ransac_iterations: int = 40000
+    ransac_iterations: int = 20000
     max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
     max_classes_fine: int = 2  # classes refined per candidate ...
     class_shortlist: float = 0.6  # ... unless their coarse score is this close to the best
@@ -92,6 +92,7 @@ class Hypothesis:
     violation: int = 0
     model_px: int = 0
     near_points: int = 0
+    n_scored: int = 0  # scene points the score was computed over
 
     @property
     def violation_frac(self) -> float:
@@ -287,6 +288,7 @@ class Identifier:
         by_index = {c.index: c for c in candidates}
         coarse: dict[tuple[int, int], list[Hypothesis]] = {}
         fine: dict[tuple[int, int], Hypothesis | None] = {}
+        global_done: set[int] = set()
         dets: list[Detection] = []
         while True:
             best: tuple[float, int, int, Hypothesis] | None = None
@@ -298,6 +300,17 @@ class Identifier:
                 for cm in live:
                     if (c.index, cm.index) not in coarse:
                         coarse[(c.index, cm.index)] = self._coarse_register(cm, c.points[m], obs)
+                # global registration only where no class explains the cluster from its principal axes: touching
+                # parts, unusual resting poses (it is the slow part, and useless for the wrong classes)
+                ratio = max((h.n_inliers / max(h.n_scored, 1) for cm in live for h in coarse[(c.index, cm.index)]
+                             if h.violation_frac <= p.max_violation), default=0.0)
+                want_global = p.global_registration == "always" or (p.global_registration == "auto" and ratio < 0.8)
+                if want_global and c.index not in global_done:
+                    global_done.add(c.index)
+                    scene_f = self._scene_features(c.points[m], obs)
+                    for cm in live:
+                        hs = coarse[(c.index, cm.index)] + self._global_hyps(cm, scene_f, obs)
+                        coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                 # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
                 ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
                                 key=lambda cm: -coarse[(c.index, cm.index)][0].score)
@@ -335,6 +348,7 @@ class Identifier:
             for cache in (coarse, fine):
                 for key in [kk for kk in cache if kk[0] == ci]:
                     del cache[key]
+            global_done.discard(ci)
         unknown: list[UnknownObject] = []
         for c in candidates:
             m = active[c.index]
@@ -349,10 +363,7 @@ class Identifier:
 
     def _coarse_register(self, cm: ClassModel, pts: np.ndarray, obs: Observation) -> list[Hypothesis]:
         """Coarse poses of class `cm` in these scene points, best first (PCA axis assignments, FPFH + RANSAC)."""
-        import open3d as o3d
-
         p = self.params
-        reg = o3d.pipelines.registration
         coarse = _o3d_cloud(pts).voxel_down_sample(p.voxel_coarse_m)
         cp = np.asarray(coarse.points)
         if len(cp) < 10:
@@ -382,22 +393,38 @@ class Identifier:
                              default=0.0)
             if best_ratio >= 0.9:
                 break
-        if p.global_registration == "always" or (p.global_registration == "auto" and best_ratio < 0.8):
-            coarse.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * p.voxel_coarse_m, max_nn=30))
-            coarse.orient_normals_towards_camera_location(obs.eye)
-            f = _fpfh(coarse, p.voxel_coarse_m)
-            o3d.utility.random.seed(p.seed)
-            res = reg.registration_ransac_based_on_feature_matching(
-                coarse, cm.coarse, f, cm.coarse_fpfh, False, 1.5 * p.voxel_coarse_m,
-                reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                 reg.CorrespondenceCheckerBasedOnDistance(1.5 * p.voxel_coarse_m)],
-                reg.RANSACConvergenceCriteria(p.ransac_iterations, 0.999),
-            )
-            if res.fitness > 0:
-                scored.append(self._coarse(cm, coarse, invert(np.asarray(res.transformation)), obs))
         scored.sort(key=lambda s: -s.score)
         return scored
+
+    def _scene_features(self, pts: np.ndarray, obs: Observation) -> tuple[Any, Any]:
+        import open3d as o3d
+
+        v = self.params.voxel_coarse_m
+        coarse = _o3d_cloud(pts).voxel_down_sample(v)
+        coarse.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * v, max_nn=30))
+        coarse.orient_normals_towards_camera_location(obs.eye)
+        return coarse, _fpfh(coarse, v)
+
+    def _global_hyps(self, cm: ClassModel, scene_f: tuple[Any, Any], obs: Observation) -> list[Hypothesis]:
+        """FPFH feature matching + RANSAC (scene -> canonical model), then the coarse ICP and score."""
+        import open3d as o3d
+
+        p = self.params
+        reg = o3d.pipelines.registration
+        coarse, f = scene_f
+        if len(coarse.points) < 10:
+            return []
+        v = p.voxel_coarse_m
+        o3d.utility.random.seed(p.seed)
+        res = reg.registration_ransac_based_on_feature_matching(
+            coarse, cm.coarse, f, cm.coarse_fpfh, False, 1.5 * v,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
+            reg.RANSACConvergenceCriteria(p.ransac_iterations, 0.999),
+        )
+        if res.fitness <= 0:
+            return []
+        return [self._coarse(cm, coarse, invert(np.asarray(res.transformation)), obs)]
 
     def _refine(self, cm: ClassModel, pts: np.ndarray, scored: list[Hypothesis], obs: Observation
                 ) -> Hypothesis | None:
@@ -445,7 +472,7 @@ class Identifier:
         pixel_area = (zmed * scale / obs.K[0, 0]) ** 2
         per_point = point_area if point_area is not None else (zmed / obs.K[0, 0]) ** 2
         score = n_inl - 2.0 * viol * pixel_area / max(per_point, 1e-12)
-        return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near)
+        return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near, len(pts))
 
     # -- instances and labels -------------------------------------------------------------------------------
     def _assign_instances(self, dets: list[Detection], prior: dict[str, np.ndarray]) -> None:

@@ -105,7 +105,7 @@ def _footprint_cells(vertices: np.ndarray, T: np.ndarray, cell: float, grow: int
 
 def simple_layout(vertices: Mapping[str, np.ndarray], rng: np.random.Generator,
                   lo: tuple[float, float] = (-0.45, -0.3), hi: tuple[float, float] = (0.45, 0.3),
-                  gap: float = 0.03, max_tries: int = 400) -> dict[str, np.ndarray]:
+                  gap: float = 0.03, max_tries: int = 1000) -> dict[str, np.ndarray]:
     """Parts lying flat at random yaw inside [lo, hi], outlines `gap` apart; ValueError if they do not fit."""
     placed: dict[str, np.ndarray] = {}
     cell = 0.01

@@ -19,6 +19,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 _ompl_quiet = False
+_ompl_seeded = False
 
 
 def _ompl():
@@ -33,9 +34,13 @@ def _ompl():
 
 
 def seed_ompl(seed: int) -> None:
-    """Seed OMPL's global RNG (must happen before the first planner is built to take effect)."""
+    """Seed OMPL's global RNG; only the first call in a process counts (OMPL refuses once sampling started)."""
+    global _ompl_seeded
+    if _ompl_seeded:
+        return
     _, _, ou = _ompl()
     ou.RNG.setSeed(int(seed) + 1)  # OMPL rejects seed 0
+    _ompl_seeded = True
 
 
 @dataclass
@@ -240,7 +245,15 @@ def plan_object_path(
     from scipy.spatial.transform import Rotation
 
     ob, og, _ = _ompl()
-    geoms = body.coal_geometries()
+    # Plan the pose of the part's own centre, so that rotations turn the part about itself (a mesh frame may lie far
+    # from the geometry: it is the assembled item's frame); convert back to T_world_mesh at the end.
+    pts = body.all_points()
+    T_mesh_c = np.eye(4)
+    T_mesh_c[:3, 3] = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    T_c_mesh = np.linalg.inv(T_mesh_c)
+    start_pose, goal_pose = np.asarray(start_pose, float), np.asarray(goal_pose, float)
+    start_c, goal_c = start_pose @ T_mesh_c, goal_pose @ T_mesh_c
+    geoms = [g for g in body.coal_geometries()]
     obs = []
     for o in obstacles:
         if o.id in allowed:
@@ -251,8 +264,10 @@ def plan_object_path(
     req.security_margin = -float(contact_tolerance)
     counter = [0]
 
-    def pose_valid(T: np.ndarray) -> bool:
+    def pose_valid(T_c: np.ndarray) -> bool:
+        """Validity of the part with its centre at T_c."""
         counter[0] += 1
+        T = T_c @ T_c_mesh
         tf = coal.Transform3s(T[:3, :3], T[:3, 3])
         for g in geoms:
             for og_, otf in obs:
@@ -261,14 +276,14 @@ def plan_object_path(
                     return False
         return True
 
-    if not pose_valid(start_pose):
+    if not pose_valid(start_c):
         return PathResult(None, "start_in_collision", "the part collides at its start pose", n_checks=counter[0])
-    if not pose_valid(goal_pose):
+    if not pose_valid(goal_c):
         return PathResult(None, "goal_in_collision", "the part collides at its target pose", n_checks=counter[0])
     space = ob.SE3StateSpace()
     b = ob.RealVectorBounds(3)
-    lo, hi = np.minimum(bounds[0], np.minimum(start_pose[:3, 3], goal_pose[:3, 3])), \
-        np.maximum(bounds[1], np.maximum(start_pose[:3, 3], goal_pose[:3, 3]))
+    lo, hi = np.minimum(bounds[0], np.minimum(start_c[:3, 3], goal_c[:3, 3])), \
+        np.maximum(bounds[1], np.maximum(start_c[:3, 3], goal_c[:3, 3]))
     for i in range(3):
         b.setLow(i, float(lo[i]))
         b.setHigh(i, float(hi[i]))
@@ -295,8 +310,8 @@ def plan_object_path(
     planner.setRange(float(range_))
     ss.setPlanner(planner)
     s0, s1 = space.allocState(), space.allocState()
-    set_T(s0, start_pose)
-    set_T(s1, goal_pose)
+    set_T(s0, start_c)
+    set_T(s1, goal_c)
     ss.setStartAndGoalStates(s0, s1)
     t0 = time.perf_counter()
     ss.solve(float(time_limit))
@@ -307,6 +322,6 @@ def plan_object_path(
         ss.simplifySolution(0.05)
     sol = ss.getSolutionPath()
     sol.interpolate(max(2, int(np.ceil(sol.length() / resolution))))
-    poses = np.array([to_T(sol.getState(k)) for k in range(sol.getStateCount())])
+    poses = np.array([to_T(sol.getState(k)) @ T_c_mesh for k in range(sol.getStateCount())])
     poses[0], poses[-1] = start_pose, goal_pose
     return PathResult(poses, "", "", plan_time=time.perf_counter() - t0, n_checks=counter[0])

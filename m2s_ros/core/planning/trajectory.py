@@ -138,7 +138,29 @@ def time_optimal(path: np.ndarray, limits: Limits, *, dt: float = 0.02, densify_
     q, qd, qdd = jt(t), jt(t, 1), jt(t, 2)
     q[0], q[-1] = path[0], path[-1]
     qd[0] = qd[-1] = 0.0
-    return Trajectory(t, q, qd, qdd, bound=T, method="toppra", info={"spline_waypoints": len(wp)})
+    # toppra's limits hold at its grid points; between them the spline may exceed them by a hair: slow down.
+    traj = enforce_limits(Trajectory(t, q, qd, qdd, bound=T, method="toppra", info={"spline_waypoints": len(wp)}),
+                          _scaled(limits, scale))
+    _require_limits(traj, limits)
+    return traj
+
+
+def _scaled(limits: Limits, scale: float) -> Limits:
+    if scale == 1.0:
+        return limits
+    return Limits(limits.lower, limits.upper, np.asarray(limits.velocity) * scale,
+                  np.asarray(limits.acceleration) * scale * scale, np.asarray(limits.jerk) * scale ** 3,
+                  limits.gripper_open, limits.gripper_closed)
+
+
+def _require_limits(traj: "Trajectory", limits: Limits) -> None:
+    bad = check_limits(traj, limits)
+    if bad:
+        raise TrajectoryLimitError("; ".join(bad))
+
+
+class TrajectoryLimitError(RuntimeError):
+    """A trajectory that would leave the joint limits (never returned)."""
 
 
 def ruckig_segment(a: np.ndarray, b: np.ndarray, limits: Limits, *, dt: float = 0.02, scale: float = 1.0) -> Trajectory:
@@ -164,7 +186,9 @@ def ruckig_segment(a: np.ndarray, b: np.ndarray, limits: Limits, *, dt: float = 
     t = np.linspace(0.0, T, n)
     q, qd, qdd = (np.array(x) for x in zip(*[rt.at_time(float(tt)) for tt in t]))
     q[0], q[-1] = a, b
-    return Trajectory(t, q, qd, qdd, bound=segment_bound(np.asarray(a), np.asarray(b), limits), method="ruckig")
+    traj = Trajectory(t, q, qd, qdd, bound=segment_bound(np.asarray(a), np.asarray(b), limits), method="ruckig")
+    _require_limits(traj, limits)
+    return traj
 
 
 def segments_rest_to_rest(path: np.ndarray, limits: Limits, *, dt: float = 0.02, scale: float = 1.0) -> Trajectory:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,6 +60,43 @@ _PALETTE = np.array(
 def default_cache_dir() -> Path:
     """Where convex decompositions are cached ($M2S_CACHE, else ~/.cache/m2s_ros)."""
     return Path(os.environ.get("M2S_CACHE", Path.home() / ".cache" / "m2s_ros")) / "collision"
+
+
+_VHACD_SCRIPT = (
+    "import sys, pybullet as p; "
+    "p.vhacd(sys.argv[1], sys.argv[2], sys.argv[3], resolution=50000, maxNumVerticesPerCH=64)"
+)
+
+
+def collision_mesh(mesh_path: str | Path, cache_dir: str | Path | None = None, timeout: float = 300.0) -> Path:
+    """The collision file for a mesh: the mesh itself when convex, else its convex decomposition (PyBullet VHACD),
+    cached by content hash. VHACD runs in a child process: it holds the GIL for seconds, which would stall a
+    physics loop running beside it. No physics client is needed, so callers may prepare meshes outside any lock."""
+    import trimesh
+
+    mesh_path = Path(mesh_path)
+    cache = Path(cache_dir) if cache_dir else default_cache_dir()
+    key = hashlib.sha1(mesh_path.read_bytes()).hexdigest()[:16]
+    out = cache / f"{key}_vhacd.obj"
+    if out.exists():
+        return out
+    mesh = trimesh.load(str(mesh_path), force="mesh")
+    if mesh.is_volume and mesh.is_convex:
+        return mesh_path
+    cache.mkdir(parents=True, exist_ok=True)
+    log.info("convex decomposition of %s (cached as %s)", mesh_path, out)
+    tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
+    try:
+        subprocess.run([sys.executable, "-c", _VHACD_SCRIPT, str(mesh_path), str(tmp), str(out.with_suffix(".log"))],
+                       check=True, timeout=timeout, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except (subprocess.SubprocessError, OSError) as e:
+        log.warning("convex decomposition failed for %s (%s); colliding with its convex hull", mesh_path, e)
+        return mesh_path
+    if not tmp.exists() or tmp.stat().st_size == 0:
+        log.warning("convex decomposition of %s is empty; colliding with its convex hull", mesh_path)
+        return mesh_path
+    tmp.replace(out)  # atomic: a parallel process never reads a half-written file
+    return out
 
 
 @dataclass
@@ -246,30 +285,6 @@ class CellWorld:
         return T @ make_pose([0, 0, self.cell.tool_offset])
 
     # -- parts ------------------------------------------------------------------------------------------------
-    def _collision_file(self, mesh_path: Path) -> Path:
-        """A convex decomposition of the mesh (cached by content hash); a convex mesh is used as it is."""
-        import trimesh
-
-        data = mesh_path.read_bytes()
-        key = hashlib.sha1(data).hexdigest()[:16]
-        self.cache_dir.mkdir(parents=True, exist_ok=True)
-        out = self.cache_dir / f"{key}_vhacd.obj"
-        if out.exists():
-            return out
-        mesh = trimesh.load(str(mesh_path), force="mesh")
-        if mesh.is_volume and mesh.is_convex:
-            return mesh_path
-        log.info("convex decomposition of %s (cached as %s)", mesh_path, out.name)
-        tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
-        logf = self.cache_dir / f"{key}_vhacd.log"
-        p.vhacd(str(mesh_path), str(tmp), str(logf), resolution=50000, maxNumVerticesPerCH=64,
-                physicsClientId=self.client)
-        if not tmp.exists() or tmp.stat().st_size == 0:
-            log.warning("vhacd failed for %s; using its convex hull", mesh_path)
-            return mesh_path
-        tmp.replace(out)  # atomic so parallel processes never read a half-written file
-        return out
-
     def spawn_part(
         self,
         id: str,
@@ -304,7 +319,7 @@ class CellWorld:
         c = self.client
         col = -1
         if collision:
-            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(self._collision_file(mesh_path)),
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(collision_mesh(mesh_path, self.cache_dir)),
                                          collisionFramePosition=(-com).tolist(), physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=str(mesh_path), rgbaColor=rgba,
                                   visualFramePosition=(-com).tolist(), physicsClientId=c)
@@ -382,6 +397,24 @@ class CellWorld:
         p.changeConstraint(cid, maxForce=2000.0, physicsClientId=self.client)
         return cid
 
+    def fastened_group(self, part: str) -> set[str]:
+        """The parts joined to `part` through fastenings, itself included (one rigid body in effect)."""
+        group, todo = {part}, [part]
+        while todo:
+            x = todo.pop()
+            for other in self.parts.values():
+                linked = other.fastened_to == x or (self.parts[x].fastened_to == other.id)
+                if linked and other.id not in group:
+                    group.add(other.id)
+                    todo.append(other.id)
+        return group
+
+    def _collide_groups(self, a: set[str], b: set[str], enable: bool) -> None:
+        for x in a:
+            for y in b:
+                p.setCollisionFilterPair(self.parts[x].uid, self.parts[y].uid, -1, -1, int(enable),
+                                         physicsClientId=self.client)
+
     def fasten(self, part: str, to: str) -> None:
         """Join `part` to part `to` (or to "world"/"table") where it is now, by a fixed constraint."""
         pa = self._part(part)
@@ -393,8 +426,10 @@ class CellWorld:
             if to == part:
                 raise ValueError("cannot fasten a part to itself")
             parent = self._part(to).uid
-            # touching parts joined rigidly must not also push each other apart
-            p.setCollisionFilterPair(parent, pa.uid, -1, -1, 0, physicsClientId=self.client)
+            if part in self.fastened_group(to):
+                raise ValueError(f"{part!r} and {to!r} are already joined")
+            # parts joined rigidly touch or overlap a little: contacts inside a subassembly would fight the joint
+            self._collide_groups(self.fastened_group(part), self.fastened_group(to), False)
         pa.fasten_cid = self._fixed(parent, -1, pa.uid)
         pa.fastened_to = to
 
@@ -403,9 +438,10 @@ class CellWorld:
         if pa.fasten_cid is None:
             raise ValueError(f"part {part!r} is not fastened")
         p.removeConstraint(pa.fasten_cid, physicsClientId=self.client)
-        if pa.fastened_to in self.parts:
-            p.setCollisionFilterPair(self.parts[pa.fastened_to].uid, pa.uid, -1, -1, 1, physicsClientId=self.client)
+        to = pa.fastened_to
         pa.fasten_cid, pa.fastened_to = None, None
+        if to in self.parts:
+            self._collide_groups(self.fastened_group(part), self.fastened_group(to), True)
 
     # -- grasp assist (simulation aid) -------------------------------------------------------------------------
     def _between_fingers(self, a: _Arm, margin: float = 0.004) -> str | None:

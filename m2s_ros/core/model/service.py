@@ -1,0 +1,135 @@
+"""The `/pose_estimator/estimate` request -> reply translation, ROS-free (the node only wires it up).
+
+Request and reply: msg_schemas/pose_estimate_request.json and pose_estimate_response.json. Bad input raises
+`RequestError(code, message)` with a clear message: no components, an empty or NaN cloud, an unreadable image or
+mesh, an unknown id in `equivalence`.
+"""
+from __future__ import annotations
+
+import base64
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, transform_points
+
+from .inference import ComponentPose, PoseEstimator
+
+
+class RequestError(ValueError):
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+def decode_image(spec: dict[str, Any]) -> np.ndarray:
+    """Grey uint8 image from {path} or {png_base64}."""
+    import cv2
+
+    if spec.get("path"):
+        img = cv2.imread(str(spec["path"]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise RequestError("bad_image", f"cannot read image {spec['path']}")
+        return img
+    if spec.get("png_base64"):
+        try:
+            raw = base64.b64decode(spec["png_base64"], validate=True)
+        except ValueError as e:
+            raise RequestError("bad_image", f"image.png_base64 is not base64: {e}") from e
+        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if img is None or img.size == 0:
+            raise RequestError("bad_image", "image.png_base64 does not decode to an image")
+        return img
+    raise RequestError("bad_image", "image needs path or png_base64")
+
+
+def sample_meshes(meshes: Sequence[dict[str, Any]], n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) area-uniform surface samples of meshes placed by their `pose` (T_component_mesh)."""
+    import trimesh
+
+    tris = []
+    for spec in meshes:
+        path = Path(spec["path"])
+        try:
+            mesh = trimesh.load(str(path), force="mesh", process=False)
+        except Exception as e:  # noqa: BLE001 - trimesh raises many kinds; all mean "unreadable"
+            raise RequestError("bad_mesh", f"cannot read mesh {path}: {e}") from e
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise RequestError("bad_mesh", f"mesh {path} has no faces")
+        T = np.eye(4)
+        if spec.get("pose") is not None:
+            try:
+                T = pose_from_json(spec["pose"])
+            except (ValueError, KeyError) as e:
+                raise RequestError("bad_request", f"mesh {path}: bad pose: {e}") from e
+        v = transform_points(T, np.asarray(mesh.vertices, float))
+        tris.append(v[np.asarray(mesh.faces)])
+    tri = np.concatenate(tris)
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / 2
+    if not np.isfinite(area).all() or area.sum() <= 0:
+        raise RequestError("bad_mesh", "meshes have no surface area")
+    rng = np.random.default_rng(seed)
+    cum = np.cumsum(area)
+    fi = np.minimum(np.searchsorted(cum, rng.random(n) * cum[-1], side="right"), len(area) - 1)
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    return np.einsum("nk,nkd->nd", w, tri[fi])
+
+
+def parse_request(req: dict[str, Any], mesh_points: int = 2048
+                  ) -> tuple[np.ndarray, list[np.ndarray], list[int], list[Any]]:
+    """(image, clouds, equivalence group per component, ids) from a request dict."""
+    comps = req.get("components") or []
+    if not comps:
+        raise RequestError("no_components", "the request has no components")
+    ids = [c.get("id") for c in comps]
+    if len(set(map(str, ids))) != len(ids):
+        raise RequestError("bad_request", f"component ids are not unique: {ids}")
+    n = int(req.get("mesh_points", mesh_points))
+    clouds = []
+    for k, c in enumerate(comps):
+        if c.get("points") is not None:
+            pts = np.asarray(c["points"], dtype=float)
+            if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3:
+                raise RequestError("bad_cloud", f"component {c['id']}: points must be at least 3 [x, y, z]")
+        elif c.get("meshes"):
+            pts = sample_meshes(c["meshes"], n, seed=k)
+        else:
+            raise RequestError("bad_cloud", f"component {c.get('id')}: empty cloud (no points, no meshes)")
+        if not np.all(np.isfinite(pts)):
+            raise RequestError("bad_cloud", f"component {c['id']}: cloud has NaN or infinite values")
+        if np.ptp(pts, axis=0).max() <= 1e-9:
+            raise RequestError("bad_cloud", f"component {c['id']}: all points coincide")
+        clouds.append(pts)
+    index = {str(i): k for k, i in enumerate(ids)}
+    equiv = list(range(len(ids)))
+    for g, group in enumerate(req.get("equivalence") or []):
+        for i in group:
+            if str(i) not in index:
+                raise RequestError("bad_request", f"equivalence names unknown component {i!r}")
+        for i in group:
+            equiv[index[str(i)]] = len(ids) + g
+    image = decode_image(req.get("image") or {})
+    return image, clouds, equiv, ids
+
+
+def estimate_reply(estimator: PoseEstimator, req: dict[str, Any], mesh_points: int = 2048,
+                   default_frame: str = "manual_step") -> tuple[dict[str, Any], list[ComponentPose]]:
+    """The reply dict (schema pose_estimate_response) and the poses, for one request."""
+    t0 = time.perf_counter()
+    image, clouds, equiv, ids = parse_request(req, mesh_points)
+    try:
+        poses = estimator.estimate(image, clouds, equiv)
+    except ValueError as e:
+        raise RequestError("bad_request", str(e)) from e
+    frame = req.get("frame") or (f"manual_step_{req['step']}" if "step" in req else default_frame)
+    comps = [{"id": i, "T_cam_canon": pose_to_json(p.T_cam_canon), "T_mesh_canon": pose_to_json(p.T_mesh_canon),
+              "T_cam_mesh": pose_to_json(p.T_cam_canon @ invert(p.T_mesh_canon))} for i, p in zip(ids, poses)]
+    reply = {"schema": "pose_estimate_response", "ok": True, "frame": frame, "components": comps,
+             "model": {"checkpoint": str(estimator.checkpoint_meta.get("path", "")),
+                       "variant": estimator.config.variant},
+             "elapsed_ms": round(1e3 * (time.perf_counter() - t0), 2)}
+    return reply, poses

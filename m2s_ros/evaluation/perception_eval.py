@@ -1,0 +1,199 @@
+"""`m2s-eval perception`: identification accuracy and 6D pose error of scene perception on random table layouts.
+
+Each trial lays one demo item's parts out on the table (stable resting poses, no overlaps), renders the cell's
+camera (config intrinsics and pose) in PyBullet, adds D435-like depth noise (on by default), and runs the detector
+with the item's parts as bodies. A part counts as identified when a detection of its equivalence group lies within
+20 mm and 10 degrees (modulo the part's symmetry) of it; equivalent parts are matched to detections by the
+Hungarian method. Translation error is that of the part's box centre; rotation error is modulo symmetry.
+
+    python -m m2s_ros.evaluation.perception_eval --trials 10 [--json] [--no-noise] [--oracle]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+log = logging.getLogger("m2s_ros.evaluation.perception")
+
+ID_TRANS_M = 0.020
+ID_ROT_RAD = np.radians(10.0)
+TARGET = {"identified": 0.95, "trans_mm": 5.0, "rot_deg": 3.0}
+
+
+def demo_items() -> list[Any]:
+    """The demo furniture: the FLISAT-like stool (with and without stretchers) and generated stools and chairs."""
+    from m2s_ros.core.furniture.generator import demo_stool, generate_item
+
+    return [demo_stool(False), demo_stool(True), generate_item("stool", 0), generate_item("chair", 0),
+            generate_item("stool", 1), generate_item("chair", 1)]
+
+
+def _layout(meshes: dict[str, Any], seed: int) -> dict[str, np.ndarray]:
+    """Parts lying flat (either side up) at random yaw over the table area the camera sees well."""
+    from m2s_ros.core.perception.scenes import simple_layout
+
+    return simple_layout({k: np.asarray(m.vertices) for k, m in meshes.items()}, np.random.default_rng(seed),
+                         lo=(-0.52, -0.36), hi=(0.52, 0.36), gap=0.015)
+
+
+def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], groups: dict[str, int]
+                 ) -> list[dict[str, Any]]:
+    """Per ground-truth part: the matched detection's errors (equivalent parts interchangeable), or None."""
+    from m2s_ros.core.perception.models import pose_errors
+
+    by_id = {b.id: b for b in bodies}
+    dets = [d for d in result.detections if d.body is not None]
+    rows = []
+    for g in sorted(set(groups.values())):
+        gt_ids = [i for i in truth if groups[i] == g]
+        ds = [d for d in dets if groups.get(d.body.id) == g]
+        err = np.full((len(ds), len(gt_ids), 2), np.inf)
+        for a, d in enumerate(ds):
+            for c, pid in enumerate(gt_ids):
+                # the detected body's pose, read as the pose of an equivalent part: same shape, other mesh frame
+                T_est = _as_equivalent(d, by_id[pid])
+                err[a, c] = pose_errors(T_est, truth[pid], by_id[pid])
+        matched: dict[str, tuple[float, float]] = {}
+        if len(ds) and len(gt_ids):
+            cost = err[:, :, 0] + 0.05 * err[:, :, 1]
+            r, c = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6))
+            for a, b in zip(r, c):
+                matched[gt_ids[b]] = (float(err[a, b, 0]), float(err[a, b, 1]))
+        for pid in gt_ids:
+            e = matched.get(pid)
+            ok = e is not None and e[0] <= ID_TRANS_M and e[1] <= ID_ROT_RAD
+            rows.append({"id": pid, "identified": bool(ok), "trans_m": None if e is None else e[0],
+                         "rot_rad": None if e is None else e[1]})
+    return rows
+
+
+def _as_equivalent(det: Any, other: Any) -> np.ndarray:
+    """T_world_other implied by a detection of an equivalent body (their box frames coincide up to G)."""
+    from m2s_ros.core.geometry import invert
+
+    if det.body.id == other.id:
+        return det.T_world_body
+    G = np.eye(4)
+    G[:3, :3] = other.G_rep
+    Gd = np.eye(4)
+    Gd[:3, :3] = det.body.G_rep
+    T_world_repcanon = det.T_world_body @ det.body.T_body_canon @ Gd
+    return T_world_repcanon @ invert(G) @ invert(other.T_body_canon)
+
+
+def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, config: str | None = None
+        ) -> dict[str, Any]:
+    from m2s_ros.core.cell_config import CellConfig
+    from m2s_ros.core.perception.depth_noise import apply_depth_noise
+    from m2s_ros.core.perception.identify import Identifier
+    from m2s_ros.core.perception.render import SceneRenderer
+    from m2s_ros.core.perception.scenes import item_bodies
+
+    cell = CellConfig.load(config)
+    items = demo_items()
+    rows: list[dict[str, Any]] = []
+    seconds: list[float] = []
+    per_trial = []
+    false_pos = 0
+    with tempfile.TemporaryDirectory(prefix="m2s_perception_eval_") as tmp, SceneRenderer(cell.camera, cell.table_size) as r:
+        idents: dict[str, tuple[Identifier, list[dict[str, Any]]]] = {}
+        for t in range(trials):
+            item = items[t % len(items)]
+            if item.name not in idents:
+                specs = item_bodies(item, Path(tmp) / item.name)
+                ident = Identifier()
+                ident.set_bodies(specs)
+                idents[item.name] = (ident, specs)
+            ident, specs = idents[item.name]
+            meshes = {s["id"]: item.meshes[int(s["id"])] for s in specs}
+            lay = None
+            lrng = np.random.default_rng(seed * 1000 + t)
+            for attempt in range(8):
+                try:
+                    lay = _layout(meshes, seed * 1000 + t * 10 + attempt)
+                    break
+                except ValueError as e:
+                    # a big item does not fit on the table in one go: leave a random part out (it must then be
+                    # reported missing, which is scored too)
+                    drop = str(lrng.choice(sorted(meshes)))
+                    log.info("trial %d: layout failed (%s); leaving part %s out", t, e, drop)
+                    meshes.pop(drop)
+            if lay is None:
+                log.warning("trial %d: %s does not fit on the table; skipped", t, item.name)
+                continue
+            present = [s for s in specs if s["id"] in lay]
+            view = r.render([(s["meshes"][0]["path"], lay[s["id"]]) for s in present])
+            rng = np.random.default_rng(seed * 7919 + t)
+            depth = apply_depth_noise(view.depth, view.K, rng) if noise else view.depth
+            res = ident.detect(depth, view.K, view.T_world_optical,
+                               segmentation=view.segmentation if oracle else None)
+            seconds.append(res.seconds)
+            groups = {s["id"]: int(item.equivalence[int(s["id"])]) for s in specs}
+            trial_rows = match_errors(res, ident.bodies, lay, groups)
+            rows += trial_rows
+            n_ok = sum(rw["identified"] for rw in trial_rows)
+            absent = {s["id"] for s in specs} - set(lay)
+            # a detection of a group with more detections than parts present is a false positive
+            n_fp = 0
+            for g in set(groups.values()):
+                n_det = sum(1 for d in res.detections if d.body is not None and groups[d.body.id] == g)
+                n_fp += max(0, n_det - sum(1 for i in lay if groups[i] == g))
+            false_pos += n_fp
+            per_trial.append({"trial": t, "item": item.name, "parts": len(trial_rows), "identified": n_ok,
+                              "absent": len(absent), "false_positives": n_fp, "unknown": len(res.unknown),
+                              "seconds": round(res.seconds, 3)})
+            log.info("trial %d %-22s %d/%d identified, %d left out, %d false positives, %d unknown, %.2f s", t,
+                     item.name, n_ok, len(trial_rows), len(absent), n_fp, len(res.unknown), res.seconds)
+    ok = [rw for rw in rows if rw["identified"]]
+    tr = np.array([rw["trans_m"] for rw in ok]) * 1e3 if ok else np.array([np.nan])
+    rot = np.degrees(np.array([rw["rot_rad"] for rw in ok])) if ok else np.array([np.nan])
+    summary = {
+        "identified": round(len(ok) / max(len(rows), 1), 4),
+        "trans_mm": {"median": round(float(np.median(tr)), 3), "p95": round(float(np.percentile(tr, 95)), 3)},
+        "rot_deg": {"median": round(float(np.median(rot)), 3), "p95": round(float(np.percentile(rot, 95)), 3)},
+        "seconds": round(float(np.mean(seconds)) if seconds else float("nan"), 3),
+    }
+    return {"summary": summary, "trials": per_trial, "parts": len(rows), "false_positives": false_pos,
+            "noise": noise, "oracle": oracle}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="m2s-eval perception", description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-noise", action="store_true", help="ideal depth (the D435 noise model is on by default)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="ORACLE: candidates from the simulator's segmentation (evaluation only)")
+    ap.add_argument("--config", default=None, help="cell params YAML (default config/cell.yaml)")
+    ap.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if not args.json else logging.WARNING, format="%(message)s")
+    t0 = time.perf_counter()
+    out = run(args.trials, args.seed, noise=not args.no_noise, oracle=args.oracle, config=args.config)
+    s = out["summary"]
+    if True:  # the human summary always; with --json the JSON object follows as the last line
+        print(f"perception over {args.trials} trials ({out['parts']} parts, noise {'on' if out['noise'] else 'off'}"
+              f"{', ORACLE segmentation' if out['oracle'] else ''}; {time.perf_counter() - t0:.1f} s total)")
+        print(f"  identified      {100 * s['identified']:.1f} %   (target >= {100 * TARGET['identified']:.0f} %)")
+        print(f"  translation     median {s['trans_mm']['median']:.2f} mm, p95 {s['trans_mm']['p95']:.2f} mm"
+              f"   (target median <= {TARGET['trans_mm']} mm)")
+        print(f"  rotation        median {s['rot_deg']['median']:.2f} deg, p95 {s['rot_deg']['p95']:.2f} deg"
+              f"   (target median <= {TARGET['rot_deg']} deg, modulo symmetry)")
+        print(f"  false positives {out['false_positives']} (detections of parts left off the table)")
+        print(f"  runtime         {s['seconds']:.2f} s per capture (wall clock, this machine's load included)")
+    if args.json:
+        print(json.dumps(s))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Node `pose_estimator`: one manual step's drawing + component clouds -> component poses in the manual camera frame.
+
+Service `/pose_estimator/estimate` (JSON, msg_schemas/pose_estimate_request.json ->
+pose_estimate_response.json): {image: {path | png_base64}, components: [{id, points | meshes: [{path, pose?}]}],
+equivalence?, step?, frame?} -> {frame, components: [{id, T_cam_canon, T_mesh_canon, T_cam_mesh}]}.
+Publishes each answer's T_cam_canon poses, in component order, on `/assembly/step_poses` (PoseArray, frame
+`manual_step_<k>`). Bad input (no components, empty or NaN cloud, unreadable image or mesh) -> an error reply.
+
+Parameters (config/cell.yaml `pose_estimator:` section, all optional): `checkpoint` (default the shipped
+m2s_ros/assets/models/pose_ours.pt), `device` (cpu), `threads` (1), `mesh_points` (2048), `frame` (default frame
+id when a request names no step, `manual_step`).
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import torch
+from geometry_msgs.msg import Pose, PoseArray
+
+from m2s_ros.core.geometry import pose_to_pq
+from m2s_ros.core.model.inference import DEFAULT_CHECKPOINT, PoseEstimator
+from m2s_ros.core.model.service import RequestError, estimate_reply
+from m2s_ros.ros.framework import QOS_DEFAULT, JsonServiceError, M2SNode, run_node
+
+
+class PoseEstimatorNode(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("pose_estimator")
+        self.checkpoint = str(self.param("checkpoint", "") or DEFAULT_CHECKPOINT)
+        self.device = str(self.param("device", "cpu"))
+        self.mesh_points = int(self.param("mesh_points", 2048))
+        self.frame = str(self.param("frame", "manual_step"))
+        torch.set_num_threads(int(self.param("threads", 1)))
+        self.estimator: PoseEstimator | None = None
+        self.load_error = ""
+        try:
+            self.estimator = PoseEstimator.load(self.checkpoint, self.device)
+            self.get_logger().info(f"model {self.estimator.config.variant} from {self.checkpoint}")
+        except (OSError, ValueError, RuntimeError) as e:
+            # stay up and say why: /health reports it, every request is answered with the reason
+            self.load_error = f"cannot load pose model {self.checkpoint}: {e}"
+            self.get_logger().error(self.load_error)
+        self._lock = threading.Lock()  # one inference at a time: torch on 1-2 cores gains nothing from more
+        self.poses_pub = self.create_publisher(PoseArray, "/assembly/step_poses", QOS_DEFAULT)
+        self.json_service("/pose_estimator/estimate", "pose_estimate_request", self.on_estimate,
+                          response_schema="pose_estimate_response")
+
+    def health(self) -> tuple[bool, str]:
+        if self.estimator is None:
+            return False, self.load_error
+        return True, f"ready ({self.estimator.config.variant})"
+
+    def on_estimate(self, req: dict[str, Any]) -> dict[str, Any]:
+        if self.estimator is None:
+            raise JsonServiceError("model_unavailable", self.load_error)
+        try:
+            with self._lock:
+                reply, poses = estimate_reply(self.estimator, req, self.mesh_points, self.frame)
+        except RequestError as e:
+            raise JsonServiceError(e.code, e.message) from e
+        if req.get("publish", True):
+            self._publish(reply["frame"], [p.T_cam_canon for p in poses])
+        return reply
+
+    def _publish(self, frame: str, transforms: list) -> None:
+        msg = PoseArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = frame
+        for T in transforms:
+            p, q = pose_to_pq(T)
+            pose = Pose()
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+            msg.poses.append(pose)
+        self.poses_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(PoseEstimatorNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

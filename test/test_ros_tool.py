@@ -1,0 +1,89 @@
+"""`m2s` and `m2s-cell` command lines against a running cell_sim (its own ROS domain)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from m2s_ros.ros.testing import running_cell
+
+pytestmark = pytest.mark.integration
+DOMAIN = 43
+
+
+def _m2s(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    env = {**os.environ, "ROS_DOMAIN_ID": str(DOMAIN), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    return subprocess.run([sys.executable, "-m", "m2s_ros.cli.ros_tool", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    with running_cell(nodes=["cell_sim"], domain_id=DOMAIN, run_dir=tmp_path_factory.mktemp("toolrun")) as c:
+        yield c
+
+
+def test_topic_service_node_lists(sim):
+    topics = _m2s("topic", "list", "-t")
+    assert topics.returncode == 0
+    assert "/camera/color/image_raw [sensor_msgs/msg/Image]" in topics.stdout
+    services = _m2s("service", "list")
+    assert "/sim/spawn" in services.stdout and "/cell_sim/health" in services.stdout
+    assert "/cell_sim" in _m2s("node", "list").stdout
+
+
+def test_echo_once_pretty_prints_json_payloads(sim):
+    r = _m2s("topic", "echo", "/sim/part_poses", "--once", "--timeout", "20")
+    assert r.returncode == 0, r.stderr
+    first = r.stdout.split("---")[0]
+    assert json.loads(first)["schema"] == "sim_part_poses"
+
+
+def test_hz_measures_the_camera_rate(sim):
+    r = _m2s("topic", "hz", "/camera/color/camera_info", "--duration", "4", "--json")
+    assert r.returncode == 0, r.stderr
+    rate = json.loads(r.stdout.strip().splitlines()[-1])["rate_hz"]
+    assert 0.5 < rate < 20
+
+
+def test_service_call_json_and_trigger(sim):
+    r = _m2s("service", "call", "/sim/status", "{}")
+    assert r.returncode == 0 and json.loads(r.stdout)["ok"] is True
+    bad = _m2s("service", "call", "/sim/status", "[1,")
+    assert bad.returncode == 1 and "bad_request" in bad.stdout
+    r = _m2s("service", "call", "/cell_sim/health")
+    assert r.returncode == 0 and json.loads(r.stdout)["success"] is True
+
+
+def test_param_get_and_set(sim):
+    r = _m2s("param", "get", "cell_sim", "physics_hz")
+    assert r.returncode == 0 and float(r.stdout) == 240.0
+    assert _m2s("param", "get", "cell_sim", "no_such_param").returncode == 1
+
+
+def test_cell_up_and_down(tmp_path):
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    up = subprocess.Popen([sys.executable, "-m", "m2s_ros.cli.cell", "up", "--nodes", "cell_sim",
+                           "--domain-id", str(DOMAIN + 1), "--run-dir", str(tmp_path)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines = []
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        line = up.stdout.readline()
+        lines.append(line)
+        if "all nodes up" in line or up.poll() is not None:
+            break
+    assert any("cell_sim" in l and "pid" in l for l in lines), lines
+    down = subprocess.run([sys.executable, "-m", "m2s_ros.cli.cell", "down", "--domain-id", str(DOMAIN + 1)],
+                          capture_output=True, text=True, timeout=30, env=env)
+    if down.returncode != 0:
+        up.kill()
+    out = up.communicate(timeout=20)[0]
+    assert down.returncode == 0, down.stderr + out
+    assert up.returncode == 0, out
+    assert (tmp_path / "cell_sim.log").exists()
