@@ -123,3 +123,27 @@ def test_tracker_respects_limits():
     assert np.all(np.abs(A) <= CELL.limits.acceleration + 1e-3)
     J = np.diff(A, axis=0) / dt
     assert np.all(np.abs(J) <= CELL.limits.jerk * 1.05)
+
+
+def test_lost_state_aborts_execution(rig):
+    world, lock, ctl = rig
+    transport = ctl.backend.transport
+    real = transport.latest_state
+    frozen = {}
+
+    def stale():
+        r = frozen.setdefault("r", real())
+        return r  # the stamp stops advancing: the sim went away
+
+    q1 = ARM.home + np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("r", ctl.execute(smooth(ARM.home, q1, T=2.0))))
+    th.start()
+    time.sleep(0.3)
+    transport.latest_state = stale
+    th.join(timeout=3)
+    assert not out["r"].ok and "lost" in out["r"].message
+    assert ctl.status_json()["error"]["code"] == "no_state"
+    transport.latest_state = real  # state back: the driver recovers by itself
+    time.sleep(0.1)
+    assert ctl.state == DriverState.IDLE

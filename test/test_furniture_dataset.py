@@ -102,10 +102,12 @@ def test_components_with_target_poses_land_on_the_drawn_lines(root) -> None:
             assert (~outside[ij[:, 1], ij[:, 0]]).mean() > 0.99, "cloud falls inside the drawing"
         for T in cams[1:]:
             assert np.allclose(T, cams[0], atol=1e-4), "all components share one camera"
-        # the drawn parts: those whose vertices all lie near a component cloud (in the mesh frame)
-        clouds = cKDTree(np.concatenate([transform_points(s["T_mesh_canon"][c].astype(float), s["points"][c])
-                                         for c in range(len(s["points"]))]))
-        parts = [p for p, m in enumerate(item.meshes) if np.median(clouds.query(m.vertices)[0]) < 0.02]
+        comps = ds.component_parts(i)
+        parts = sorted(p for c in comps for p in c)
+        for c, cp in enumerate(comps):  # each cloud really is sampled from its component's parts
+            mesh_pts = transform_points(s["T_mesh_canon"][c].astype(float), s["points"][c])
+            near = cKDTree(np.concatenate([item.meshes[p].vertices for p in cp]))
+            assert near.query(mesh_pts)[0].max() < max(max(item.meshes[p].extents) for p in cp)
         cam = Camera(cams[0], size=S, scale=ds.scale(i))
         buf = rasterize([item.meshes[p] for p in parts], cam, part_ids=parts)
         V = np.concatenate([item.meshes[p].vertices for p in parts])

@@ -13,7 +13,7 @@ from m2s_ros.core.graph.baselines import GEO_CLUSTER_NOTE, GeoClusterConfig, geo
 from m2s_ros.core.graph.data import load_item
 from m2s_ros.core.graph.graph_png import draw_graph_png
 from m2s_ros.core.graph.set_of_marks import draw_marks, mark_anchor, read_png, render_scene
-from m2s_ros.core.graph.shape import load_shape
+from m2s_ros.core.graph.shape import equivalence_from_meshes, load_shape
 from m2s_ros.core.graph.tree import equivalence_from_descriptors, validation_errors
 from m2s_ros.evaluation import graph_eval
 
@@ -98,6 +98,7 @@ def test_equivalence_from_meshes() -> None:
     desc = {p: (s.invariants() if (s := load_shape(rec.mesh_path(p))) else None) for p in range(rec.parts_ct)}
     groups = equivalence_from_descriptors(desc)
     assert [g for g in groups if len(g) > 1] == [[0, 1], [5, 6]]
+    assert equivalence_from_meshes({p: rec.mesh_path(p) for p in range(rec.parts_ct)}) == groups
 
 
 def test_set_of_marks_draws_white_digits_on_black_boxes() -> None:
@@ -154,3 +155,12 @@ def test_eval_vlm_method_against_a_loopback_endpoint(monkeypatch, capsys) -> Non
         assert sum(1 for p in srv.requests[2]["messages"][1]["content"] if p["type"] == "image_url") >= 2
     finally:
         srv.close()
+
+
+@have_data
+def test_strict_scores_invalid_trees_as_missing(capsys) -> None:
+    assert graph_eval.main(["--dataset", str(IKEA), "--method", "recorded", "--json", "--strict"]) == 0
+    j = _last_json(capsys.readouterr().out)
+    assert j["strict"] is True and j["invalid_predictions"] == 28
+    assert j["success_rate"]["average"] == pytest.approx(29.41, abs=0.01)  # invalid trees never match exactly
+    assert j["simple"]["f1"] < 51.63  # but lose the nodes they got right

@@ -175,3 +175,15 @@ def test_recorded_replies_score_fast() -> None:
     assert time.perf_counter() - t0 < 0.5
     assert sum(s.exact for s in scores) == 30
     assert sum(not s.valid for s in scores) == 28
+
+
+def test_many_interchangeable_parts_stay_fast() -> None:
+    # 19 identical parts (worse than any IKEA-Manual item): the search is bounded by group counts
+    t0 = time.perf_counter()
+    for seed in range(20):
+        rng = random.Random(seed)
+        gt = random_tree(list(range(19)), rng)
+        pred = random_tree(list(range(19)), rng)
+        s = score_item(pred, gt, 19, [list(range(19))])
+        assert s.simple_matches >= 1  # the root
+    assert time.perf_counter() - t0 < 3.0

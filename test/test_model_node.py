@@ -6,6 +6,8 @@ what is tested here, accuracy is `m2s-eval pose`'s job.
 from __future__ import annotations
 
 import base64
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,24 +68,27 @@ def test_estimate_from_meshes_and_points_publishes_pose_array(cell) -> None:
                                           "pose": {"position": [1, 0, 0], "orientation": [0, 0, 0, 1]}}]},
                {"id": "leg1", "points": cloud}],
            "equivalence": [["leg0", "leg1"]]}
+    # listen first (the topic is not latched), then ask
+    got: list = []
+    listener = threading.Thread(target=lambda: got.append(
+        cell.wait_for_message("/assembly/step_poses", PoseArray, timeout=30)))
+    listener.start()
+    time.sleep(2.0)  # discovery of the new subscription
     reply = cell.call_json("/pose_estimator/estimate", req, timeout=60)
     validate(reply, "pose_estimate_response")
     assert reply["frame"] == "manual_step_2" and [c["id"] for c in reply["components"]] == ["seat", "leg0", "leg1"]
     leg0 = reply["components"][1]
     # the canonical frame of the moved leg sits at the leg's centroid in its component frame
     assert np.allclose(pose_from_json(leg0["T_mesh_canon"])[:3, 3], [1, 0, 0], atol=0.02)
-    msg = cell.wait_for_message("/assembly/step_poses", PoseArray, timeout=10)
-    if msg is None:  # the first answer may predate the subscription: ask again
-        with_b64 = dict(req, image={"png_base64": base64.b64encode((tmp / "step.png").read_bytes()).decode()})
-        cell.call_json("/pose_estimator/estimate", with_b64, timeout=60)
-        msg = cell.wait_for_message("/assembly/step_poses", PoseArray, timeout=10)
+    listener.join()
+    msg = got[0]
     assert msg is not None and len(msg.poses) == 3 and msg.header.frame_id == "manual_step_2"
 
 
 @pytest.mark.parametrize("change, code", [
     ({"components": []}, "bad_request"),
     ({"components": [{"id": "a", "points": [[0, 0, 0], [1, 0, 0]]}]}, "bad_request"),
-    ({"components": [{"id": "a", "points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1e400]]}]}, "bad_cloud"),
+    ({"components": [{"id": "a", "points": [[0, 0, 0], [0, 0, 0], [0, 0, 0]]}]}, "bad_cloud"),
     ({"components": [{"id": "a", "meshes": [{"path": "/nonexistent.obj"}]}]}, "bad_mesh"),
     ({"image": {"path": "/nonexistent.png"}}, "bad_image"),
     ({"image": {"png_base64": "bm90IGFuIGltYWdl"}}, "bad_image"),
@@ -96,8 +101,20 @@ def test_bad_input_gives_clear_error(cell, change, code) -> None:
     assert reply["ok"] is False and reply["error"]["code"] == code and reply["error"]["message"]
 
 
-def test_nan_text_is_refused(cell) -> None:
+def test_png_base64_image(cell) -> None:
+    b64 = base64.b64encode((cell.tmp / "step.png").read_bytes()).decode()
+    req = {"schema": "pose_estimate_request", "image": {"png_base64": b64}, "publish": False,
+           "components": [{"id": 0, "points": [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]},
+                          {"id": 1, "points": [[0, 0, 0], [0.2, 0, 0], [0, 0.1, 0], [0, 0, 0.3]]}]}
+    reply = cell.call_json("/pose_estimator/estimate", req, timeout=30)
+    assert reply["frame"] == "manual_step" and len(reply["components"]) == 2
+
+
+@pytest.mark.parametrize("bad", ["NaN", "Infinity", "1e400"])
+def test_nan_text_is_refused(cell, bad) -> None:
     text = ('{"schema": "pose_estimate_request", "image": {"path": "%s"}, '
-            '"components": [{"id": "a", "points": [[NaN, 0, 0], [1, 0, 0], [0, 1, 0]]}]}' % (cell.tmp / "step.png"))
+            '"components": [{"id": "a", "points": [[%s, 0, 0], [1, 0, 0], [0, 1, 0]]}]}' % (cell.tmp / "step.png", bad))
     reply = cell.call_json_raw("/pose_estimator/estimate", text, timeout=30)
     assert reply["ok"] is False and reply["error"]["code"] in ("bad_request", "bad_cloud")
+    assert "NaN" in reply["error"]["message"] or "finite" in reply["error"]["message"].lower() or \
+        "json" in reply["error"]["message"].lower()

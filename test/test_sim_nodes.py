@@ -112,11 +112,17 @@ def test_spawn_fasten_poses_camera_snapshot(cell, box, tmp_path):
     assert T_b[2, 3] > 0.1  # still in the air when fastened
     with pytest.raises(JsonServiceError):
         cell.call_json("/sim/fasten", {"part": "zz", "to": "a"})
-    time.sleep(0.5)
-    m = cell.wait_for_message("/sim/part_poses", String, 5.0)
-    poses = {p["id"]: p for p in json.loads(m.data)["parts"]}
-    assert poses["b"]["fastened_to"] == "a"
-    np.testing.assert_allclose(pose_from_json(poses["b"]["pose"])[:3, 3], T_b[:3, 3], atol=0.01)  # held up there
+    def rel_pose():
+        time.sleep(0.3)
+        m = cell.wait_for_message("/sim/part_poses", String, 5.0)
+        poses = {p["id"]: p for p in json.loads(m.data)["parts"]}
+        assert poses["b"]["fastened_to"] == "a"
+        Ta, Tb = (pose_from_json(poses[k]["pose"]) for k in "ab")
+        return np.linalg.inv(Ta) @ Tb
+
+    r1, r2 = rel_pose(), rel_pose()
+    np.testing.assert_allclose(r1, r2, atol=2e-3)  # one rigid body
+    assert r1[2, 3] > 0.07  # b is held up above a, not resting on it (0.03)
     cell.call_json("/sim/unfasten", {"part": "b"})
     img = cell.wait_for_message("/camera/depth/image_raw", Image, 5.0)
     assert img.encoding == "32FC1" and (img.width, img.height) == (CELL.camera.width, CELL.camera.height)
@@ -142,3 +148,52 @@ def test_set_joints_and_reset(cell):
     np.testing.assert_allclose(joints(cell, "left_arm"), CELL.arms["left_arm"].home, atol=5e-3)
     st = cell.call_json("/sim/status", {})
     assert st["real_time_factor"] > 0.3
+
+
+def test_joint_trajectory_topic_and_stop_mid_motion(cell):
+    import threading
+
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    arm = "left_arm"
+    q0 = joints(cell, arm)
+    q1 = q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    msg = JointTrajectory()
+    msg.joint_names = CELL.arms[arm].joint_names
+    for t, q in ((0.0, q0), (1.0, q1)):
+        pt = JointTrajectoryPoint()
+        pt.positions = [float(v) for v in q]
+        pt.time_from_start = Duration(sec=int(t), nanosec=int((t % 1) * 1e9))
+        msg.points.append(pt)
+    pub = cell.publisher(f"/{arm}/joint_trajectory", JointTrajectory)
+    t_end = time.monotonic() + 5
+    while pub.get_subscription_count() == 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    pub.publish(msg)
+    t_end = time.monotonic() + 6
+    while time.monotonic() < t_end and np.max(np.abs(joints(cell, arm) - q1)) > 0.01:
+        time.sleep(0.1)
+    np.testing.assert_allclose(joints(cell, arm), q1, atol=0.01)
+
+    # a long move, stopped half way: execute answers "stopped", the arm stays short of the goal
+    q2 = q1 + np.array([-1.2, 0.0, 0.0, 0.0, 0.0, 0.0])
+    out = {}
+
+    def run():
+        try:
+            cell.call_json(f"/{arm}/execute", {"trajectory": traj(arm, q1, q2, T=3.0)}, timeout=20)
+        except JsonServiceError as e:
+            out["code"] = e.code
+
+    th = threading.Thread(target=run)
+    th.start()
+    time.sleep(1.0)
+    ok, _ = cell.call_trigger(f"/{arm}/stop")
+    th.join(timeout=10)
+    assert ok and out.get("code") == "stopped"
+    time.sleep(0.3)
+    q_stop = joints(cell, arm)
+    assert abs(q_stop[0] - q2[0]) > 0.2
+    time.sleep(0.3)
+    np.testing.assert_allclose(joints(cell, arm), q_stop, atol=2e-3)

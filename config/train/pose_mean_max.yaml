@@ -23,7 +23,7 @@ train:
   lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 10         # wall-clock budget on the 2-core CPU; max_steps is fixed from the measured step time
+  time_budget_min: 10          # minutes of training steps on the 2-core CPU; the cosine follows this clock
   max_steps: null
   grad_clip: 1.0
   log_every: 20

@@ -21,7 +21,7 @@ from m2s_ros.core.graph.data import ItemRecord, load_ikea
 from m2s_ros.core.graph.metrics import ItemScore, score_item, summarise
 from m2s_ros.core.graph.parse import ParseError, parse_tree_text
 from m2s_ros.core.graph.shape import load_shape
-from m2s_ros.core.graph.tree import Nested, TreeError, tree_from_steps
+from m2s_ros.core.graph.tree import Nested, TreeError, tree_from_steps, validation_errors
 
 log = logging.getLogger("m2s_eval.graph")
 
@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action="store_true", help="last line: one JSON object with the results")
     ap.add_argument("--items", nargs="*", help="only these Category/name items")
     ap.add_argument("--per-item", action="store_true", help="include per-item scores in the JSON")
+    ap.add_argument("--strict", action="store_true",
+                    help="score an invalid predicted tree as no prediction (default: scored as written)")
     ap.add_argument("--model", default="gpt-4o", help="vlm: model name")
     ap.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible endpoint (key from OPENAI_API_KEY)")
     ap.add_argument("--attempts", type=int, default=3, help="vlm: validation re-asks")
@@ -137,12 +139,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     preds: dict[str, Nested | None] = {}
+    n_of = {r.ref: r.parts_ct for r in records}
     for r in records:
         try:
             preds[r.ref] = pred_fn(r)
         except TreeError as e:
             log.warning("%s: %s", r.ref, e)
             preds[r.ref] = None
+    if args.strict:
+        preds = {ref: (p if p is not None and not validation_errors(p, n_of[ref]) else None)
+                 for ref, p in preds.items()}
     scores, score_s = evaluate(records, preds)
     summary = summarise(scores).to_json()
     out: dict[str, Any] = {"method": args.method, "items": summary["items"],
@@ -151,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                            "scoring_seconds": round(score_s, 4),
                            "success_by_part_count": summary["success_by_part_count"],
                            "by_bucket": summary["by_bucket"],
-                           "invalid_predictions": summary["invalid_predictions"], "note": NOTES[args.method]}
+                           "invalid_predictions": summary["invalid_predictions"], "strict": bool(args.strict),
+                           "note": NOTES[args.method]}
     if args.per_item:
         out["per_item"] = {r.ref: {"parts": s.n_parts, "exact": s.exact, "simple_f1": round(s.simple[2], 4),
                                    "hard_f1": round(s.hard[2], 4), "valid": s.valid, "error": s.error}

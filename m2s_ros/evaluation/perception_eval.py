@@ -96,7 +96,7 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
     from m2s_ros.core.perception.depth_noise import apply_depth_noise
     from m2s_ros.core.perception.identify import Identifier
     from m2s_ros.core.perception.render import SceneRenderer
-    from m2s_ros.core.perception.scenes import item_bodies
+    from m2s_ros.core.perception.scenes import LayoutError, item_bodies
 
     cell = CellConfig.load(config)
     items = demo_items()
@@ -116,17 +116,16 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
             ident, specs = idents[item.name]
             meshes = {s["id"]: item.meshes[int(s["id"])] for s in specs}
             lay = None
-            lrng = np.random.default_rng(seed * 1000 + t)
-            for attempt in range(8):
+            for attempt in range(12):
                 try:
-                    lay = _layout(meshes, seed * 1000 + t * 10 + attempt)
+                    lay = _layout(meshes, seed * 1000 + t * 20 + attempt)
                     break
-                except ValueError as e:
-                    # a big item does not fit on the table in one go: leave a random part out (it must then be
-                    # reported missing, which is scored too)
-                    drop = str(lrng.choice(sorted(meshes)))
-                    log.info("trial %d: layout failed (%s); leaving part %s out", t, e, drop)
-                    meshes.pop(drop)
+                except LayoutError as e:
+                    # a big item may not fit on the table at once: every third failure leaves the part that did
+                    # not fit out (it must then be reported missing, which is scored too)
+                    if attempt % 3 == 2 and len(meshes) > 1:
+                        log.info("trial %d: %s; leaving it out", t, e)
+                        meshes.pop(e.part)
             if lay is None:
                 log.warning("trial %d: %s does not fit on the table; skipped", t, item.name)
                 continue

@@ -130,10 +130,9 @@ class ManualPlannerNode(M2SNode):
         scene = self._scene_png(req)
         with self._plan_lock:
             if rec.source == "ikea_manual":
-                inputs = ikea_inputs(rec, with_images=backend.wants_images and scene is None, dataset_dir=dataset)
+                inputs = ikea_inputs(rec, with_images=backend.wants_images, dataset_dir=dataset, scene=scene)
             else:
                 inputs = folder_inputs(rec, Path(str(item)), with_images=backend.wants_images)
-            if scene is not None:
                 inputs.scene_image = scene
             try:
                 result = ManualPlanner(backend, cfg).plan(inputs)

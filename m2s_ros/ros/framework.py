@@ -213,6 +213,22 @@ class M2SNode(Node):
     def json_client(self, name: str) -> JsonClient:
         return JsonClient(self, name, self.cb_group)
 
+    def call_service(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0) -> Any:
+        """Blocking call of a plain (non-JSON) service from inside a callback; raises JsonServiceError."""
+        clients = self.__dict__.setdefault("_plain_clients", {})
+        client = clients.get((srv_type, name))
+        if client is None:
+            client = clients[(srv_type, name)] = self.create_client(srv_type, name, callback_group=self.cb_group)
+        if not client.wait_for_service(timeout_sec=min(timeout, 5.0)):
+            raise JsonServiceError("unavailable", f"service {name} is not available")
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s")
+        return future.result()
+
     def close(self) -> None:
         """Override to release resources (called once on shutdown, before destroy_node)."""
 

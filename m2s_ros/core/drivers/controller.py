@@ -86,8 +86,9 @@ class ArmController:
             self.last_reading = r
             self.tracker.reset(r.positions)
             self.state = DriverState.IDLE
-        else:
-            self._set_error(ErrorCode.NO_STATE, "no state from the arm yet")
+        else:  # normal at start-up: the state arrives once the node spins; the loop clears this
+            self.state, self.error, self.message = DriverState.ERROR, ErrorCode.NO_STATE, "no state from the arm yet"
+            log.info("waiting for the arm's first state")
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="arm_control", daemon=True)
         self._thread.start()
@@ -201,18 +202,26 @@ class ArmController:
 
     def _cycle(self, now: float) -> None:
         reading = self.backend.read_state()
+        st = self.backend.status()
         if reading is not None:
             self.last_reading = reading
-            if self.state == DriverState.ERROR and self.error == ErrorCode.NO_STATE:
-                self.state, self.error, self.message = DriverState.IDLE, ErrorCode.OK, ""
-                self.tracker.reset(reading.positions)
-        st = self.backend.status()
-        if st.error == ErrorCode.HARDWARE and self.state != DriverState.ERROR:
-            self._set_error(ErrorCode.HARDWARE, st.message)
-            self._finish(False, st.message)
         if self._stop_req.is_set():
             self._do_stop()
             return
+        if reading is None or st.error == ErrorCode.NO_STATE:
+            # streaming blind is never right: abort and wait for the state to come back
+            if self._job is not None:
+                self._finish(False, "lost the arm's state during execution")
+            if self.state != DriverState.ERROR:
+                self._set_error(ErrorCode.NO_STATE, st.message or "no state from the arm")
+            return
+        if self.state == DriverState.ERROR and self.error == ErrorCode.NO_STATE:
+            self.state, self.error, self.message = DriverState.IDLE, ErrorCode.OK, ""
+            self.tracker.reset(reading.positions)
+            log.info("arm state received")
+        if st.error == ErrorCode.HARDWARE and self.state != DriverState.ERROR:
+            self._set_error(ErrorCode.HARDWARE, st.message)
+            self._finish(False, st.message)
         job = self._job
         if job is None:
             return

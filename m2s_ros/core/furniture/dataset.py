@@ -164,9 +164,12 @@ def make_division(item: Item, comps: list[list[int]], samples: list[np.ndarray],
 def item_samples(item: Item, cfg: DatasetConfig, rng: np.random.Generator) -> list[dict[str, Any]]:
     """All samples of one item: up to cfg.divisions distinct divisions x cfg.cameras cameras.
 
-    Each sample dict has the contract fields plus `scale` (pixels per metre of the orthographic drawing) and
-    `division` (index of its division within the item; divisions share their clouds).
+    Each sample dict has the contract fields plus `scale` (pixels per metre of the orthographic drawing),
+    `components` (part ids per component) and `division` (index of its division within the item; divisions share
+    their clouds).
     """
+    if item.parts_ct > 63:
+        raise ValueError(f"{item.name}: {item.parts_ct} parts; shards record component parts as 63-bit masks")
     graph = item.contact_graph()
     samples = part_samples(item, cfg.points, seed=cfg.seed)
     areas = _part_areas(item)
@@ -201,6 +204,7 @@ def item_samples(item: Item, cfg: DatasetConfig, rng: np.random.Generator) -> li
                 "family": item.family,
                 "item_id": item.item_id,
                 "scale": np.float32(cam.scale),
+                "components": [div.components[k] for k in perm],
                 "division": d_ix,
                 "_div": div,       # shared clouds: shards store each division's clouds once
                 "_perm": perm,
@@ -220,7 +224,7 @@ def _write_shard(path: Path, samples: list[dict[str, Any]]) -> None:
     each sample component points at its cloud row (`comp_cloud`)."""
     S = samples[0]["image"].shape[0]
     rows: dict[int, int] = {}
-    clouds, Tm, comp_cloud, eqs, Tc = [], [], [], [], []
+    clouds, Tm, masks, comp_cloud, eqs, Tc = [], [], [], [], [], []
     comp_start, comp_count = [], []
     n_rows = 0
     for s in samples:
@@ -228,15 +232,17 @@ def _write_shard(path: Path, samples: list[dict[str, Any]]) -> None:
         perm = s.get("_perm")
         if div is None:  # a plain sample dict (no shared division): store its clouds as they are
             pts, T, perm = s["points"], s["T_mesh_canon"], np.arange(len(s["points"]))
+            comps = s.get("components") or [[] for _ in perm]
             key = None
         else:
-            pts, T, key = div.points, div.T_mesh_canon, id(div)
+            pts, T, key, comps = div.points, div.T_mesh_canon, id(div), div.components
         if key is None or key not in rows:
             if key is not None:
                 rows[key] = n_rows
             start = n_rows
             clouds.append(np.asarray(pts, np.float32))
             Tm.append(np.asarray(T, np.float32))
+            masks.append(np.array([sum(1 << p for p in c) for c in comps], np.int64))
             n_rows += len(pts)
         else:
             start = rows[key]
@@ -256,6 +262,7 @@ def _write_shard(path: Path, samples: list[dict[str, Any]]) -> None:
         comp_cloud=np.concatenate(comp_cloud),
         clouds=np.concatenate(clouds),
         cloud_T_mesh_canon=np.concatenate(Tm),
+        cloud_parts=np.concatenate(masks),
         T_cam_canon=np.concatenate(Tc),
         equiv=np.concatenate(eqs),
         scale=np.asarray([s["scale"] for s in samples], np.float32),
@@ -374,6 +381,9 @@ def load_split(root: str | Path, split: str) -> dict[str, np.ndarray]:
             for k in ("image_bits", "comp_count", "clouds", "cloud_T_mesh_canon", "T_cam_canon", "equiv", "scale",
                       "family", "item_id"):
                 parts.setdefault(k, []).append(z[k])
+            # optional (shards of the first pose_v1 lack it): the parts of each cloud as a bit mask, 0 = unknown
+            parts.setdefault("cloud_parts", []).append(
+                z["cloud_parts"] if "cloud_parts" in z.files else np.zeros(len(z["clouds"]), np.int64))
             parts.setdefault("comp_start", []).append(z["comp_start"] + comp_base)
             parts.setdefault("comp_cloud", []).append(z["comp_cloud"] + cloud_base)
             comp_base += len(z["equiv"])
@@ -415,6 +425,12 @@ class PoseStepDataset(_TorchDataset):
     def scale(self, i: int) -> float:
         """Pixels per metre of sample i's orthographic drawing: pixel = (x, y) * scale + S / 2."""
         return float(self.data["scale"][i])
+
+    def component_parts(self, i: int) -> list[list[int]]:
+        """Part ids of each component of sample i (in the sample's component order)."""
+        a, c = int(self.data["comp_start"][i]), int(self.data["comp_count"][i])
+        masks = self.data["cloud_parts"][self.data["comp_cloud"][a:a + c]]
+        return [[p for p in range(63) if (int(m) >> p) & 1] for m in masks]
 
     def sample_numpy(self, i: int) -> dict[str, Any]:
         a, c = int(self.data["comp_start"][i]), int(self.data["comp_count"][i])

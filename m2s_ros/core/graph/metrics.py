@@ -129,15 +129,19 @@ def _max_matches(pred: list[_Node], gt: list[_Node], col: Mapping[int, int], uni
     check = _Realisable(universe, col)
     order = sorted(range(len(pred)), key=lambda i: (len(candidates[i]) == 0, -len(pred[i].parts)))
     order = [i for i in order if candidates[i]]
-    suffix = [0] * (len(order) + 1)
-    for k in range(len(order) - 1, -1, -1):
-        suffix[k] = suffix[k + 1] + 1
+    # Bound: nodes can only match ground-truth nodes with the same group counts, one each.
+    pcc = [_ccount(pred[i].parts, col) for i in order]
     best_box = [best]
+
+    def bound(k: int, used_g: frozenset[int]) -> int:
+        need = Counter(pcc[k:])
+        have = Counter(gcc[j] for j in range(len(gt)) if j not in used_g)
+        return sum(min(c, have[key]) for key, c in need.items())
 
     def dfs(k: int, pairs: list, used_g: frozenset[int], count: int) -> None:
         if count > best_box[0]:
             best_box[0] = count
-        if k == len(order) or count + suffix[k] <= best_box[0]:
+        if k == len(order) or count + bound(k, used_g) <= best_box[0]:
             return
         for j, extra in candidates[order[k]]:
             if j in used_g:

@@ -170,8 +170,9 @@ class OpenAIBackend:
                 resp = self.client.chat.completions.create(model=self.model, messages=chat,
                                                            temperature=request.temperature,
                                                            max_tokens=self.max_tokens)
-                text = resp.choices[0].message.content
-                return text or ""
+                if not resp.choices:
+                    raise BackendError("the endpoint answered without a choice")
+                return resp.choices[0].message.content or ""
             except Exception as e:  # classified below; anything unexpected is not retried
                 if not isinstance(e, self._openai.OpenAIError):
                     raise
@@ -348,10 +349,12 @@ class ManualPlanner:
                                          *imgs(inputs.scene_image, inputs.cover_page)])]
         entries: list[PartEntry] | None = None
         err = ""
+        last_reply: str | None = None
         for attempt in range(self.config.max_attempts):
             reply = self._ask(prov, VLMRequest("parts", msgs, inputs.item, attempt))
             if reply is None:
                 break
+            last_reply = reply
             try:
                 entries = parse_part_list(reply, n)
                 break
@@ -360,9 +363,9 @@ class ManualPlanner:
                 msgs = msgs + [Message("assistant", [reply]), Message("user", [self._prompt("reask_parts", error=err,
                                                                                             **fmt)])]
         if entries is None:
-            # Part names are only labels; the plan can go on without them, and provenance says so.
+            # Part names are only labels; the plan goes on with what was readable, and provenance says so.
             prov["parts_error"] = err or "no part list"
-            entries = [PartEntry(label=p, name=f"part {p}") for p in range(n)]
+            entries = _lenient_parts(last_reply, n)
         names = {e.label: e.name for e in entries}
         table = "\n".join(f"{e.label}: {e.name}" for e in entries)
 
@@ -440,6 +443,19 @@ class ManualPlanner:
         return None, why
 
 
+def _lenient_parts(reply: str | None, n: int) -> list[PartEntry]:
+    """Whatever labels in range a rejected part list gave (first use wins); ``part N`` for the rest."""
+    got: dict[int, PartEntry] = {}
+    if reply:
+        try:
+            for e in parse_part_list(reply):
+                if 0 <= e.label < n and e.label not in got:
+                    got[e.label] = e
+        except ParseError:
+            pass
+    return [got.get(p, PartEntry(label=p, name=f"part {p}")) for p in range(n)]
+
+
 def _note(b: VLMBackend) -> str:
     if b.name == "annotated":
         return "oracle: the graph comes from the manual's own step annotations, not from a model"
@@ -471,10 +487,12 @@ def render_pdf_pages(pdf: Path, pages: Sequence[int] | None = None, scale: float
         doc.close()
 
 
-def ikea_inputs(rec: ItemRecord, *, with_images: bool, dataset_dir: Path | None = None) -> PlanInputs:
-    """Planner inputs for an IKEA-Manual item. Its scene image is rendered from the meshes (the data set has no
-    photograph of the parts laid out) and marked; step images are the manual_img crops where the data set has
-    them, else the annotated step pages."""
+def ikea_inputs(rec: ItemRecord, *, with_images: bool, dataset_dir: Path | None = None,
+                scene: bytes | None = None) -> PlanInputs:
+    """Planner inputs for an IKEA-Manual item. The scene image is ``scene`` (a labelled photograph from
+    perception or a file) or else rendered from the meshes (the data set has no photograph of the parts laid
+    out) and marked; step images are the manual_img crops where the data set has them, else the annotated step
+    pages."""
     inputs = PlanInputs(item=rec.ref, n_parts=rec.parts_ct, equivalence=rec.equivalence,
                         equivalence_source="ikea_manual geometric_equivalence_relation",
                         meshes={p: str(rec.mesh_path(p)) for p in range(rec.parts_ct) if rec.mesh_path(p)})
@@ -482,9 +500,12 @@ def ikea_inputs(rec: ItemRecord, *, with_images: bool, dataset_dir: Path | None 
         return inputs
     from .set_of_marks import draw_marks, png_bytes, render_scene
 
-    img, masks = render_scene({p: (str(rec.mesh_path(p)) if rec.mesh_path(p) else None)
-                               for p in range(rec.parts_ct)})
-    inputs.scene_image = png_bytes(draw_marks(img, masks))
+    if scene is not None:
+        inputs.scene_image = scene
+    else:
+        img, masks = render_scene({p: (str(rec.mesh_path(p)) if rec.mesh_path(p) else None)
+                                   for p in range(rec.parts_ct)})
+        inputs.scene_image = png_bytes(draw_marks(img, masks))
     if rec.pdf is not None:
         pages = render_pdf_pages(rec.pdf, scale=0.8)
         inputs.cover_page = pages[0] if pages else None

@@ -123,6 +123,18 @@ def load_shape(path: str | Path | None) -> Shape | None:
     return shape_from_mesh(v, t)
 
 
+def equivalence_from_meshes(mesh_paths: dict[int, str | Path | None], rtol: float = 0.02) -> list[list[int]]:
+    """Groups of parts whose meshes have the same shape (pose- and triangulation-independent invariants equal
+    within ``rtol``); a part without a mesh is its own group."""
+    from .tree import equivalence_from_descriptors
+
+    desc = {}
+    for pid, path in mesh_paths.items():
+        s = load_shape(path)
+        desc[pid] = s.invariants() if s is not None else None
+    return equivalence_from_descriptors(desc, rtol=rtol)
+
+
 def merge_shapes(shapes: list[Shape]) -> Shape:
     """Union of parts (a subassembly): samples concatenated and subsampled, sizes added; its spreads and extents
     are estimated from the samples (area-weighted, so the estimate follows the surface)."""

@@ -4,9 +4,9 @@ Seeded; AdamW with linear warm-up then a cosine decay; the whole training split 
 2-core CPU); a tqdm progress bar; a JSONL metrics log; model checkpoints hold config and weights together, and the
 optimizer state lives in a separate `train_state.pt` used only by `--resume`.
 
-With `train.time_budget_min` and no `max_steps`, the number of steps is fixed after the first timed steps
-(budget / measured step time) so the cosine schedule ends when the budget does; that number is saved and reused on
-resume. The final model is exported (fp16 if asked) to `out.export`.
+With `train.time_budget_min` and no `max_steps`, the cosine follows the training time spent over the budget, so
+it ends with the budget however busy the shared CPU is (the step count reached is logged and saved). The final
+model is exported (fp16 if asked) to `out.export`.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ DEFAULTS: dict[str, Any] = {
     "model": {},
     "loss": {"permute": True},
     "train": {"batch_size": 16, "lr": 5.0e-4, "min_lr_fraction": 0.02, "weight_decay": 1.0e-4,
-              "warmup_steps": 200, "max_steps": None, "time_budget_min": None, "timing_steps": 20,
+              "warmup_steps": 200, "max_steps": None, "time_budget_min": None,
               "grad_clip": 1.0, "log_every": 20, "val_every": 500, "checkpoint_every": 250, "threads": 1},
     "out": {"dir": "runs/train/ours", "export": None, "export_fp16": True},
 }
@@ -76,11 +76,11 @@ def set_key(cfg: dict[str, Any], dotted: str, value: Any) -> None:
     d[keys[-1]] = value
 
 
-def lr_factor(step: int, warmup: int, total: int, min_fraction: float) -> float:
-    """Linear warm-up to 1, then cosine down to min_fraction at `total`."""
+def lr_factor(step: int, warmup: int, progress: float, min_fraction: float) -> float:
+    """Linear warm-up over `warmup` steps to 1, then cosine down to min_fraction as progress goes 0 -> 1."""
     if step < warmup:
         return (step + 1) / max(1, warmup)
-    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    p = min(1.0, max(0.0, progress))
     return min_fraction + (1.0 - min_fraction) * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
@@ -120,6 +120,7 @@ class Trainer:
         self.step = 0
         self.samples_seen = 0
         self.train_time_s = 0.0
+        self.wall_time_s = 0.0
         self.max_steps: int | None = tc["max_steps"]
         self.rng = np.random.default_rng(cfg["seed"])
         self.order: list[int] = []
@@ -128,14 +129,15 @@ class Trainer:
     # -- state -------------------------------------------------------------------------------------------------
     def meta(self) -> dict[str, Any]:
         return {"step": self.step, "samples_seen": self.samples_seen, "train_time_s": round(self.train_time_s, 1),
-                "max_steps": self.max_steps, "data_root": self.cfg["data"]["root"], "seed": self.cfg["seed"],
+                "wall_time_s": round(self.wall_time_s, 1), "max_steps": self.max_steps,
+                "data_root": self.cfg["data"]["root"], "seed": self.cfg["seed"],
                 "n_train_samples": len(self.train), "n_val_samples": len(self.val), "val": self.last_val,
                 "n_parameters": count_parameters(self.model)}
 
     def save(self) -> None:
         save_checkpoint(self.out_dir / "last.pt", self.model, self.cfg, self.meta())
         torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "samples_seen": self.samples_seen,
-                    "train_time_s": self.train_time_s, "max_steps": self.max_steps, "order": self.order,
+                    "train_time_s": self.train_time_s, "wall_time_s": self.wall_time_s, "order": self.order,
                     "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
                    self.out_dir / "train_state.pt")
 
@@ -146,7 +148,7 @@ class Trainer:
         st = torch.load(self.out_dir / "train_state.pt", map_location="cpu", weights_only=False)
         self.opt.load_state_dict(st["optimizer"])
         self.step, self.samples_seen = st["step"], st["samples_seen"]
-        self.train_time_s, self.max_steps, self.order = st["train_time_s"], st["max_steps"], st["order"]
+        self.train_time_s, self.wall_time_s, self.order = st["train_time_s"], st["wall_time_s"], st["order"]
         self.rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
         log.info("resumed at step %d (%.0f s trained)", self.step, self.train_time_s)
@@ -183,51 +185,53 @@ class Trainer:
         self.last_val = {"step": self.step, **metrics.get("all", {})}
         return metrics
 
-    def run(self, log_file: Path, progress: bool = True) -> dict[str, Any]:
+    def progress(self) -> float:
+        """Schedule progress in [0, 1]: by steps when max_steps is set, else by training time over the budget."""
         tc = self.cfg["train"]
-        budget_s = tc["time_budget_min"] * 60.0 if tc["time_budget_min"] else None
-        if self.max_steps is None and budget_s is None:
+        if self.max_steps:
+            return (self.step - tc["warmup_steps"]) / max(1, self.max_steps - tc["warmup_steps"])
+        return self.train_time_s / (60.0 * tc["time_budget_min"])
+
+    def done(self) -> bool:
+        tc = self.cfg["train"]
+        if self.max_steps is not None and self.step >= self.max_steps:
+            return True
+        return bool(tc["time_budget_min"]) and self.train_time_s >= 60.0 * tc["time_budget_min"]
+
+    def run(self, log_file: Path, progress: bool = True) -> dict[str, Any]:
+        """Train until max_steps or the time budget (time spent in training steps; validation not counted).
+
+        With a time budget the cosine follows the elapsed training time, so it ends when the budget does however
+        busy the shared CPU is; the number of steps then depends on the machine (it is logged and saved)."""
+        tc = self.cfg["train"]
+        if self.max_steps is None and not tc["time_budget_min"]:
             raise ValueError("set train.max_steps or train.time_budget_min")
         from tqdm import tqdm
-        bar = tqdm(total=self.max_steps, initial=self.step, desc=self.cfg["name"], unit="step",
-                   disable=not progress, dynamic_ncols=True)
-        timing: list[float] = []
+        total = self.max_steps if self.max_steps else None
+        bar = tqdm(total=total, initial=self.step, desc=self.cfg["name"], unit="step", disable=not progress,
+                   dynamic_ncols=True)
+        wall0 = time.perf_counter() - self.wall_time_s
         with open(log_file, "a") as logf:
             def write(rec: dict[str, Any]) -> None:
                 logf.write(json.dumps(rec) + "\n")
                 logf.flush()
 
-            while True:
-                if self.max_steps is not None and self.step >= self.max_steps:
-                    break
-                if budget_s is not None and self.train_time_s >= budget_s * 1.05:
-                    log.warning("time budget spent at step %d before max_steps", self.step)
-                    break
-                total = self.max_steps or 10 ** 9
-                lr = tc["lr"] * lr_factor(self.step, tc["warmup_steps"], total, tc["min_lr_fraction"])
+            while not self.done():
+                lr = tc["lr"] * lr_factor(self.step, tc["warmup_steps"], self.progress(), tc["min_lr_fraction"])
                 t0 = time.perf_counter()
                 terms = self.train_step(self.next_batch(), lr)
-                dt = time.perf_counter() - t0
-                self.train_time_s += dt
+                self.train_time_s += time.perf_counter() - t0
+                self.wall_time_s = time.perf_counter() - wall0
                 self.step += 1
                 self.samples_seen += tc["batch_size"]
-                if self.max_steps is None:
-                    timing.append(dt)
-                    if len(timing) >= tc["timing_steps"]:
-                        # median step time of the first steps fixes the schedule's length to the budget
-                        per_step = float(np.median(timing[2:] or timing))
-                        self.max_steps = max(self.step + 1, int((budget_s - self.train_time_s) / per_step)
-                                             + self.step)
-                        log.info("%.2f s/step -> max_steps = %d for %.0f min", per_step, self.max_steps,
-                                 budget_s / 60)
-                        bar.reset(total=self.max_steps)
-                        bar.update(self.step)
                 bar.update(1)
                 if self.step % tc["log_every"] == 0 or self.step == 1:
                     rec = {"step": self.step, "samples": self.samples_seen, "train_time_s": round(self.train_time_s, 1),
-                           "lr": lr, **{k: round(v, 6) for k, v in terms.items()}}
+                           "wall_time_s": round(self.wall_time_s, 1), "lr": lr,
+                           **{k: round(v, 6) for k, v in terms.items()}}
                     write(rec)
-                    bar.set_postfix(loss=f"{terms['total']:.4f}", lr=f"{lr:.1e}")
+                    bar.set_postfix(loss=f"{terms['total']:.4f}", lr=f"{lr:.1e}",
+                                    done=f"{100 * min(1.0, self.progress()):.0f}%")
                 if tc["val_every"] and self.step % tc["val_every"] == 0:
                     m = self.validate()
                     if m:
@@ -238,6 +242,7 @@ class Trainer:
                 m = self.validate()
                 if m:
                     write({"step": self.step, "train_time_s": round(self.train_time_s, 1), "val": m, "final": True})
+            self.wall_time_s = time.perf_counter() - wall0
         bar.close()
         self.save()
         return self.meta()

@@ -87,6 +87,14 @@ def lying_pose(vertices: np.ndarray, yaw: float, xy: tuple[float, float], flip: 
     return T
 
 
+class LayoutError(ValueError):
+    """The parts do not fit; `part` is the one that could not be placed."""
+
+    def __init__(self, part: str):
+        super().__init__(f"could not place {part} without overlap")
+        self.part = part
+
+
 def _footprint_cells(vertices: np.ndarray, T: np.ndarray, cell: float, grow: int) -> set[tuple[int, int]]:
     """Grid cells under a part's convex xy outline (1 cell = `cell` metres), grown by `grow` cells."""
     import cv2
@@ -127,5 +135,5 @@ def simple_layout(vertices: Mapping[str, np.ndarray], rng: np.random.Generator,
             occupied |= cells
             break
         else:
-            raise ValueError(f"could not place {pid} without overlap")
+            raise LayoutError(pid)
     return placed

@@ -234,10 +234,9 @@ def enforce_limits(traj: Trajectory, limits: Limits, *, tol: float = 1e-3, max_r
     for _ in range(max_rounds):
         vr = float(np.max(np.abs(traj.qd) / np.asarray(limits.velocity)))
         ar = float(np.max(np.abs(traj.qdd) / np.asarray(limits.acceleration)))
-        k = max(vr, np.sqrt(ar), 1.0)
-        if k <= 1 + tol:
+        if vr <= 1 + tol / 4 and ar <= 1 + tol / 4:
             return traj
-        k *= 1.0 + tol  # land strictly inside
+        k = max(vr, np.sqrt(ar), 1.0) * (1.0 + 1e-4)  # land strictly inside
         traj = Trajectory(traj.t * k, traj.q, traj.qd / k, traj.qdd / (k * k), traj.bound, traj.method,
                           {**traj.info, "time_scaled": float(k) * traj.info.get("time_scaled", 1.0)})
     return traj

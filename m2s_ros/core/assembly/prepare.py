@@ -1,0 +1,113 @@
+"""Turn a job into files the nodes read: the item folder, the manual's pages and step drawings, the layout."""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from m2s_ros.core.assembly.job import Job
+from m2s_ros.core.cell_config import REPO_ROOT, CellConfig
+from m2s_ros.core.furniture.item import Item, load_item, write_item
+from m2s_ros.core.furniture.render import fit_camera, render_manual, render_meshes, sample_view, surface_centroid
+from m2s_ros.core.geometry import pose_from_json, pose_to_json
+
+log = logging.getLogger(__name__)
+
+STEP_IMAGE_SIZE = 576  # the manual drawings' resolution (the paper's); the estimator resizes to its own
+
+
+@dataclass
+class PreparedJob:
+    job: Job
+    item: Item
+    item_dir: Path  # item.json + parts/NN.obj (IKEA-Manual layout)
+    manual_dir: Path  # cover.png, step_K.png pages, crops/step_K.png drawings
+    layout: dict[str, np.ndarray]  # body id "p<k>" -> T_world_mesh on the table
+
+    def mesh_path(self, part: int) -> Path:
+        return self.item_dir / "parts" / f"{part:02d}.obj"
+
+
+def materialise_item(ref: str, cache: Path) -> tuple[Item, Path]:
+    """The item and a folder holding it: generated items are written once into the cache."""
+    if ref.startswith("generated:"):
+        from m2s_ros.core.furniture import generator
+
+        spec = ref.split(":")[1:]
+        if spec == ["demo_stool"]:
+            item = generator.demo_stool()
+        elif spec == ["demo_stool_stretchers"]:
+            item = generator.demo_stool(stretchers=True)
+        elif len(spec) == 2:
+            item = generator.generate_item(spec[0], int(spec[1]))
+        else:
+            raise ValueError(f"bad generated item reference {ref!r} (generated:demo_stool or generated:<family>:<seed>)")
+        out = cache / item.name
+        if not (out / "item.json").exists():
+            write_item(item, out)
+        return item, out
+    item = load_item(ref)
+    if item.source and Path(item.source).is_dir() and (Path(item.source) / "item.json").exists():
+        return item, Path(item.source)
+    out = cache / item.name.replace("/", "_")
+    if not (out / "item.json").exists():
+        write_item(item, out)
+    return item, out
+
+
+def step_drawing(item: Item, parts: list[int], seed: int, size: int = STEP_IMAGE_SIZE) -> np.ndarray:
+    """A manual-style drawing of `parts` in assembled pose, framed as the pose dataset frames its views."""
+    meshes = [item.meshes[p] for p in parts]
+    az, el = sample_view(np.random.default_rng(seed))
+    cam = fit_camera(meshes, az, el, item.up, size=size, center=surface_centroid(meshes))
+    return render_meshes(meshes, cam, part_ids=parts)
+
+
+def step_images_for_graph(graph: dict, item: Item, manual_dir: Path, seed: int = 0) -> dict[int, Path]:
+    """One drawing per graph step: the manual's own crop when a manual step joins the same parts, else drawn."""
+    crops = manual_dir / "crops"
+    crops.mkdir(parents=True, exist_ok=True)
+    manual_steps = {tuple(sorted(p for c in comps for p in c)): k + 1 for k, comps in enumerate(item.tree_steps())}
+    out: dict[int, Path] = {}
+    for s in graph["steps"]:
+        parts = tuple(sorted(int(p) for p in s["parts"]))
+        k = manual_steps.get(parts)
+        name = f"step_{k}.png" if k is not None else f"graph_step_{s['id']}.png"
+        path = crops / name
+        if not path.exists():
+            cv2.imwrite(str(path), step_drawing(item, list(parts), seed=seed + 1000 * (k or 100 + int(s["id"]))))
+        out[int(s["id"])] = path
+    return out
+
+
+def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> PreparedJob:
+    """Item folder, manual pages (rendered when the job says `render`) and the seeded table layout."""
+    from m2s_ros.core.sim.layout import random_layout
+
+    cache = cache or (REPO_ROOT / "runs" / "items")
+    item, item_dir = materialise_item(job.item, cache)
+    if job.manual == "render":
+        manual_dir = item_dir / "manual"
+        if not (manual_dir / "cover.png").exists():
+            render_manual(item, manual_dir, seed=job.layout_seed)
+    else:
+        manual_dir = Path(job.manual)
+        if not manual_dir.is_dir():
+            raise FileNotFoundError(f"job {job.name}: manual folder {manual_dir} not found")
+    layout_file = item_dir / f"layout_seed{job.layout_seed}.json"
+    if layout_file.exists():
+        layout = {k: pose_from_json(v) for k, v in json.loads(layout_file.read_text()).items()}
+    else:
+        meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
+        base = f"p{_largest_part(item)}"
+        layout = random_layout(meshes, cell, seed=job.layout_seed, base_part=base)
+        layout_file.write_text(json.dumps({k: pose_to_json(v) for k, v in layout.items()}, indent=1))
+    return PreparedJob(job, item, item_dir, manual_dir, layout)
+
+
+def _largest_part(item: Item) -> int:
+    return int(np.argmax([m.area for m in item.meshes]))

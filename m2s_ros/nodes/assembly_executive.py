@@ -1,0 +1,388 @@
+"""Node `assembly_executive`: `/assemble` runs the configured job end to end and records the run.
+
+Thin: job preparation, the step loop and the report live in m2s_ros.core.assembly; this node only implements the
+runner's CellPort over the other nodes' services and publishes progress.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray
+from sensor_msgs.msg import Image
+from std_srvs.srv import SetBool, Trigger
+
+from m2s_ros.core.assembly.job import Job
+from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_for_graph
+from m2s_ros.core.assembly.run_record import RunRecord
+from m2s_ros.core.assembly.runner import AssemblyRunner, Body, StepFailure
+from m2s_ros.core.cell_config import REPO_ROOT
+from m2s_ros.core.geometry import pose_from_json, pose_to_json, pose_to_pq
+from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, run_node
+
+# motion-planner failure codes -> the run report's reasons
+_PLAN_REASONS = {"no_ik": "no_ik", "start_in_collision": "no_path", "goal_in_collision": "no_path",
+                 "timeout": "no_path", "no_path": "no_path", "no_grasp": "no_grasp"}
+
+
+class RosCellPort:
+    """The runner's view of the cell, over ROS services (sim or hardware)."""
+
+    def __init__(self, node: "AssemblyExecutive", prepared: PreparedJob, record: RunRecord):
+        self.node, self.prepared, self.record = node, prepared, record
+        self.job = prepared.job
+        self.hardware = node.param("cell_backend", "sim") != "sim"
+        self.poses: dict[str, np.ndarray] = {}  # last known world pose per body id
+        self.bodies: dict[str, Body] = {}
+        self.retreat: dict[str, dict] = {}
+        self.held: dict[str, str] = {}
+
+    # -- helpers --------------------------------------------------------------------------------------------------
+    def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
+        return self.node.json_client_cached(service).call(payload, timeout=timeout)
+
+    def _body_json(self, b: Body) -> dict[str, Any]:
+        return {"id": b.id, "meshes": [{"path": str(self.prepared.mesh_path(p)), "pose": pose_to_json(b.offsets[p]),
+                                        "part": p} for p in b.parts]}
+
+    def _execute(self, arm: str, trajectory: dict[str, Any]) -> None:
+        try:
+            self._json(f"/{arm}/execute", {"trajectory": trajectory}, timeout=120.0)
+        except JsonServiceError as e:
+            raise StepFailure("execution_failed", f"{arm}: {e.code}: {e.message}") from e
+
+    def _gripper(self, arm: str, close: bool) -> None:
+        req = SetBool.Request()
+        req.data = close
+        res = self.node.call_service(SetBool, f"/{arm}/gripper", req, timeout=15.0)
+        if not res.success:
+            raise StepFailure("gripper_failed", f"{arm}: {res.message}")
+
+    def _set_scene(self, held: dict[str, str] | None = None) -> None:
+        bodies = []
+        for b in self.bodies.values():
+            if b.id in self.poses:
+                bodies.append({**self._body_json(b), "pose": pose_to_json(self.poses[b.id])})
+        self._json("/motion_planner/set_scene", {"bodies": bodies, "held": held or self.held}, timeout=20.0)
+
+    # -- CellPort ---------------------------------------------------------------------------------------------------
+    def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:
+        for b in bodies:
+            self.bodies[b.id] = b
+        if self.job.perception == "oracle":
+            truth = self.node.sim_part_poses(timeout=5.0)
+            out = {b.id: truth[b.id] for b in bodies if b.id in truth}
+        else:
+            try:
+                rep = self._json("/perception/detect", {"bodies": [self._body_json(b) for b in bodies]}, timeout=60.0)
+            except JsonServiceError as e:
+                raise StepFailure("perception_failed", f"{e.code}: {e.message}") from e
+            out = {p["id"]: pose_from_json(p["pose"]) for p in rep.get("parts", []) if p.get("pose")}
+        self.poses.update(out)
+        return out
+
+    def estimate(self, step_index: int, image: Path, clouds: dict[str, np.ndarray],
+                 equivalence: list[list[str]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        req = {"image": {"path": str(image)}, "frame": f"manual_step_{step_index}",
+               "components": [{"id": cid, "points": np.asarray(pts, float).round(5).tolist()}
+                              for cid, pts in clouds.items()], "equivalence": equivalence}
+        if self.job.checkpoint:
+            req["checkpoint"] = self.job.checkpoint
+        try:
+            rep = self._json("/pose_estimator/estimate", req, timeout=60.0)
+        except JsonServiceError as e:
+            raise StepFailure("estimate_failed", f"{e.code}: {e.message}") from e
+        return {c["id"]: (pose_from_json(c["T_cam_canon"]), pose_from_json(c["T_mesh_canon"]))
+                for c in rep["components"]}
+
+    def pick(self, arm: str, body: Body) -> None:
+        self._set_scene()
+        try:
+            plan = self._json("/motion_planner/plan_pick", {"arm": arm, "part_id": body.id}, timeout=60.0)
+        except JsonServiceError as e:
+            raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"pick {body.id} with {arm}: {e.message}") from e
+        self._gripper(arm, False)
+        self._execute(arm, plan["approach"])
+        self._gripper(arm, True)
+        self.held[arm] = body.id
+        self._execute(arm, plan["lift"])
+        self.node.object_in_tool[arm] = plan.get("object_in_tool")
+
+    def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
+        self.node.publish_targets({body.id: T_world_target})
+        req = {"arm": arm, "part_id": body.id, "target_pose": pose_to_json(T_world_target)}
+        if self.node.object_in_tool.get(arm):
+            req["object_in_tool"] = self.node.object_in_tool[arm]
+        try:
+            plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
+        except JsonServiceError as e:
+            raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
+        self._execute(arm, plan["carry"])
+        if plan.get("insert"):
+            self._execute(arm, plan["insert"])
+        self.retreat[arm] = plan.get("retreat")
+
+    def fasten(self, body: Body, to: Body) -> None:
+        if self.hardware:
+            self.node.wait_for_operator(f"fasten {body.id} to {to.id}")
+            return
+        try:
+            self._json("/sim/fasten", {"part": body.id, "to": to.id}, timeout=10.0)
+        except JsonServiceError as e:
+            raise StepFailure("fasten_failed", e.message) from e
+
+    def release(self, arm: str) -> None:
+        self._gripper(arm, False)
+        self.held.pop(arm, None)
+        retreat = self.retreat.pop(arm, None)
+        if retreat:
+            self._execute(arm, retreat)
+
+    def snapshot(self, path: Path) -> None:
+        if not self.hardware:
+            self._json("/sim/snapshot", {"path": str(path)}, timeout=20.0)
+
+
+class AssemblyExecutive(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("assembly_executive")
+        self.job_ref = str(self.param("job", "stool"))
+        self.run_root = Path(str(self.param("run_root", "") or (REPO_ROOT / "runs" / "jobs")))
+        self._busy = threading.Lock()
+        self._cancel = threading.Event()
+        self._confirm = threading.Event()
+        self._current = "idle"
+        self._clients: dict[str, Any] = {}
+        self._truth: dict[str, np.ndarray] = {}
+        self._truth_event = threading.Event()
+        self._labeled: Image | None = None
+        self.object_in_tool: dict[str, Any] = {}
+
+        self.pub_status = self.json_publisher("/assembly/status", "progress", latched=True)
+        self.pub_targets = self.create_publisher(PoseArray, "/assembly/target_poses", QOS_LATCHED)
+        self.create_service(Trigger, "/assemble", self.on_assemble, callback_group=self.cb_group)
+        self.create_service(Trigger, "/assembly/cancel", self.on_cancel, callback_group=self.cb_group)
+        self.create_service(Trigger, "/assembly/confirm", self.on_confirm, callback_group=self.cb_group)
+        self.json_subscription("/sim/part_poses", "sim_part_poses", self._on_truth)
+        self.create_subscription(Image, "/scene/labeled_image", self._on_labeled, QOS_LATCHED,
+                                 callback_group=self.cb_group)
+        self.status("idle", "waiting for /assemble")
+
+    # -- plumbing -----------------------------------------------------------------------------------------------------
+    def json_client_cached(self, name: str) -> Any:
+        if name not in self._clients:
+            self._clients[name] = self.json_client(name)
+        return self._clients[name]
+
+    def _on_truth(self, msg: dict[str, Any]) -> None:
+        self._truth = {p["id"]: pose_from_json(p["pose"]) for p in msg.get("parts", [])}
+        self._truth_event.set()
+
+    def _on_labeled(self, msg: Image) -> None:
+        self._labeled = msg
+
+    def sim_part_poses(self, timeout: float = 5.0) -> dict[str, np.ndarray]:
+        self._truth_event.clear()
+        self._truth_event.wait(timeout)
+        return dict(self._truth)
+
+    def status(self, phase: str, message: str, step: int | None = None, total: int | None = None) -> None:
+        payload: dict[str, Any] = {"phase": phase, "message": message, "stamp": time.time()}
+        if step is not None:
+            payload["step"] = int(step)
+        if total is not None:
+            payload["steps_total"] = int(total)
+        self._current = f"{phase}: {message}"
+        self.pub_status.publish(payload)
+        self.get_logger().info(f"[{phase}] {message}")
+
+    def publish_targets(self, targets: dict[str, np.ndarray]) -> None:
+        msg = PoseArray()
+        msg.header.frame_id = "world"
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for T in targets.values():
+            p, q = pose_to_pq(T)
+            pose = Pose()
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+            msg.poses.append(pose)
+        self.pub_targets.publish(msg)
+
+    def wait_for_operator(self, what: str, timeout: float = 600.0) -> None:
+        self._confirm.clear()
+        self.status("confirm", f"operator: {what}, then call /assembly/confirm")
+        if not self._confirm.wait(timeout):
+            raise StepFailure("no_confirmation", f"no operator confirmation for '{what}' within {timeout:.0f} s")
+
+    # -- services -----------------------------------------------------------------------------------------------------
+    def on_cancel(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        running = self._busy.locked()
+        self._cancel.set()
+        if running:
+            for arm in ("left_arm", "right_arm"):
+                try:
+                    self.call_service(Trigger, f"/{arm}/stop", Trigger.Request(), timeout=2.0)
+                except JsonServiceError:
+                    pass
+        res.success = running
+        res.message = "cancelling: arms stopped, the run ends after the current phase" if running else "nothing is running"
+        return res
+
+    def on_confirm(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        self._confirm.set()
+        res.success, res.message = True, "confirmed"
+        return res
+
+    def on_assemble(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        if not self._busy.acquire(blocking=False):
+            res.success = False
+            res.message = f"refused: an assembly is already running ({self._current})"
+            return res
+        try:
+            self._cancel.clear()
+            summary = self.assemble()
+            res.success = summary["steps_done"] == summary["steps_total"]
+            res.message = json.dumps(summary)
+        except Exception as e:  # noqa: BLE001 - report the reason, keep the node
+            self.get_logger().error(f"/assemble failed: {type(e).__name__}: {e}")
+            self.status("failed", f"{type(e).__name__}: {e}")
+            res.success = False
+            res.message = json.dumps({"steps_done": 0, "steps_total": 0, "error": f"{type(e).__name__}: {e}"})
+        finally:
+            self._busy.release()
+        return res
+
+    # -- the job ---------------------------------------------------------------------------------------------------------
+    def _record_for(self, job: Job) -> tuple[RunRecord, bool]:
+        """The unfinished run of this job (resume), or a new run folder."""
+        root = self.run_root / job.name
+        current = root / "current.txt"
+        if current.exists():
+            rec = RunRecord(Path(current.read_text().strip()))
+            state = rec.load_state()
+            if state and not state.get("complete"):
+                return rec, True
+        rec = RunRecord(root / time.strftime("%Y%m%d-%H%M%S"))
+        root.mkdir(parents=True, exist_ok=True)
+        current.write_text(str(rec.root))
+        return rec, False
+
+    def assemble(self) -> dict[str, Any]:
+        t0 = time.monotonic()
+        job = Job.load(self.job_ref)
+        prepared = prepare_job(job, self.cell)
+        record, resumed = self._record_for(job)
+        record.event("assemble", job=job.name, resumed=resumed, source=job.source)
+        port = RosCellPort(self, prepared, record)
+        if not port.hardware:
+            self._sync_sim(prepared, record, resumed)
+        if job.perception != "oracle":
+            self.status("perceive", "capturing the table")
+            port.locate([Body(f"p{i}", [i], {i: np.eye(4)}) for i in range(prepared.item.parts_ct)]
+                        if not resumed else [])
+            time.sleep(0.5)  # the labelled image is published right after the detection
+            self._save_scene_image(record)
+        graph = self._graph(prepared, record, resumed)
+        images = step_images_for_graph(graph, prepared.item, prepared.manual_dir, seed=job.layout_seed)
+        meshes = {i: m for i, m in enumerate(prepared.item.meshes)}
+        runner = AssemblyRunner(
+            port=port, record=record, meshes=meshes, graph=graph, manual_images=images, arms=list(job.arms),
+            pose_source=job.pose_source, position_tolerance=job.position_tolerance,
+            angle_tolerance=job.angle_tolerance, seed=job.layout_seed,
+            progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel)
+        summary = runner.run()
+        self._save_world(prepared, record)
+        seconds = round(time.monotonic() - t0, 1)
+        provenance = graph.get("provenance", {})
+        report = record.write_report(
+            f"Assembly of {prepared.item.name} ({job.name})",
+            {"steps done": f"{summary['steps_done']} / {summary['steps_total']}", "seconds": seconds,
+             "graph from": f"{provenance.get('backend')} ({'oracle: the manual annotations' if provenance.get('oracle') else provenance.get('model')})",
+             "poses from": job.pose_source, "perception": job.perception, "resumed": resumed,
+             "failure": (summary.get("failed") or {}).get("reason", "none")},
+            runner.results, {"Labelled scene": "scene_labeled.png", "Assembly graph": "graph.png"})
+        record.event("report", path=str(report))
+        return {"steps_done": summary["steps_done"], "steps_total": summary["steps_total"], "seconds": seconds,
+                "report": str(report), "run_dir": str(record.root), "resumed": resumed,
+                "failed": (summary.get("failed") or {}).get("reason")}
+
+    def _progress(self, prepared: PreparedJob, record: RunRecord, k: int, n: int, phase: str, msg: str) -> None:
+        self.status(phase, msg, k, n)
+        if phase == "verified":  # a fastened step: what a restarted simulator must get back
+            self._save_world(prepared, record)
+
+    def _save_scene_image(self, record: RunRecord) -> None:
+        msg = self._labeled
+        if msg is None or record.path("scene_labeled.png").exists():
+            return
+        import cv2
+
+        img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, -1)
+        if msg.encoding == "rgb8":
+            img = img[:, :, ::-1]
+        cv2.imwrite(str(record.path("scene_labeled.png")), img)
+
+    def _graph(self, prepared: PreparedJob, record: RunRecord, resumed: bool) -> dict[str, Any]:
+        path = record.path("graph.json")
+        if resumed and path.exists():
+            return json.loads(path.read_text())
+        self.status("plan", f"assembly graph from {prepared.job.planner}")
+        req: dict[str, Any] = {"item": str(prepared.item_dir), "backend": prepared.job.planner}
+        scene = record.path("scene_labeled.png")
+        if scene.exists():
+            req["scene_image"] = str(scene)
+        graph = self.json_client_cached("/manual_planner/plan").call(req, timeout=300.0)
+        path.write_text(json.dumps(graph, indent=1))
+        try:
+            from m2s_ros.core.graph.graph_png import draw_graph_png
+
+            draw_graph_png(graph, record.path("graph.png"))
+        except Exception as e:  # noqa: BLE001 - the picture is a nicety
+            self.get_logger().warning(f"graph picture failed: {e}")
+        return graph
+
+    def _sync_sim(self, prepared: PreparedJob, record: RunRecord, resumed: bool) -> None:
+        """Fresh run: the layout on an empty table. Resumed run: a restarted simulator gets the recorded world back."""
+        truth = self.sim_part_poses(timeout=3.0)
+        world_file = record.path("world.json")
+        if resumed and world_file.exists():
+            world = json.loads(world_file.read_text())
+            if set(truth) >= set(world["poses"]):
+                return
+            self.status("resume", "simulator lost its parts: restoring the recorded world")
+            poses = {k: pose_from_json(v) for k, v in world["poses"].items()}
+            fasten = world.get("fastened", [])
+        else:
+            poses, fasten = prepared.layout, []
+        self.call_service(Trigger, "/sim/clear", Trigger.Request(), timeout=10.0)
+        parts = [{"id": pid, "mesh": str(prepared.mesh_path(int(pid[1:]))), "pose": pose_to_json(T)}
+                 for pid, T in poses.items()]
+        self.json_client_cached("/sim/spawn").call({"parts": parts}, timeout=120.0)
+        for a, b in fasten:
+            self.json_client_cached("/sim/fasten").call({"part": a, "to": b}, timeout=10.0)
+        record.event("world_spawned", parts=len(parts), fastened=len(fasten))
+
+    def _save_world(self, prepared: PreparedJob, record: RunRecord) -> None:
+        if self.param("cell_backend", "sim") != "sim":
+            return
+        truth = self.sim_part_poses(timeout=3.0)
+        state = record.load_state()
+        fastened = []
+        for b in state.get("bodies", []):
+            for p in b["parts"]:
+                if f"p{p}" != b["id"]:
+                    fastened.append([f"p{p}", b["id"]])
+        record.path("world.json").write_text(json.dumps(
+            {"poses": {k: pose_to_json(v) for k, v in truth.items()}, "fastened": fastened}, indent=1))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(AssemblyExecutive, args, num_threads=8)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,121 @@
+"""MotionPlanner: pick and place with checked trajectories, reasons for unreachable targets, two arms."""
+import numpy as np
+import pytest
+
+from m2s_ros.core.cell_config import CellConfig
+from m2s_ros.core.geometry import make_pose, pose_from_rpy
+from m2s_ros.core.planning.collision import CoalChecker
+from m2s_ros.core.planning.grasps import grasp_candidates
+from m2s_ros.core.planning.planner import Holding, MotionPlanner, PlanningScene, ScenePart
+from m2s_ros.core.planning.rrt import densify, seed_ompl
+from m2s_ros.core.planning.trajectory import check_limits
+
+seed_ompl(3)
+OFF = np.array([0.1, 0.2, 0.3])  # part geometry away from its mesh frame origin (an assembled item's frame)
+
+
+def box(ext, off=OFF):
+    e = np.asarray(ext) / 2
+    return np.array([[sx * e[0], sy * e[1], sz * e[2]] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) + off
+
+
+def at(xyz, yaw):
+    return pose_from_rpy(xyz, [0, 0, yaw]) @ make_pose(-OFF)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    cell = CellConfig.load()
+    return cell, MotionPlanner(cell)
+
+
+def scene(cell):
+    return PlanningScene(
+        {"stick": ScenePart("stick", at([-0.15, 0.15, 0.015], 0.5), [box([0.4, 0.03, 0.03])]),
+         "board": ScenePart("board", at([0.2, -0.15, 0.1], 0.3), [box([0.3, 0.02, 0.2])])},
+        arm_states={a: c.home for a, c in cell.arms.items()})
+
+
+def all_trajs(plan):
+    return [t for t in (getattr(plan, k, None) for k in ("approach", "grasp", "lift", "carry", "insert", "retreat")) if t]
+
+
+def test_grasp_heuristics():
+    stick = box([0.4, 0.03, 0.03], np.zeros(3)) + [0, 0, 0.015]
+    g = grasp_candidates(stick)[0]
+    assert g.kind == "stick_top"
+    assert np.allclose(g.approach, [0, 0, -1])  # top-down
+    assert abs(g.T_world_tool[:3, 1] @ [1, 0, 0]) < 1e-6  # closing across the stick, not along it
+    assert g.width == pytest.approx(0.03)
+    board = box([0.3, 0.02, 0.2], np.zeros(3)) + [0, 0, 0.1]  # standing on its long edge
+    g = grasp_candidates(board)[0]
+    assert g.kind == "board_edge" and np.allclose(g.approach, [0, 0, -1], atol=1e-6)
+    assert g.T_world_tool[2, 3] == pytest.approx(0.2 - 0.03)  # 3 cm below the top surface
+    assert abs(g.T_world_tool[:3, 1] @ [0, 1, 0]) == pytest.approx(1.0)  # closing across the thickness
+    assert grasp_candidates(box([0.3, 0.2, 0.15], np.zeros(3))) == []  # wider than the gripper everywhere
+
+
+def test_pick_and_place(planner):
+    cell, mp = planner
+    sc = scene(cell)
+    for arm, part, target in [("left_arm", "stick", at([-0.05, 0.28, 0.015], 1.4)),
+                              ("right_arm", "board", at([0.25, 0.22, 0.1], -0.4))]:
+        q0 = cell.arms[arm].home
+        pick = mp.plan_pick(arm, part, sc, q0)
+        assert pick.ok, (pick.reason, pick.message)
+        assert np.allclose(pick.approach.q[0], q0)
+        # the part's pose in the tool frame reproduces its world pose at the grasp
+        kin = mp.kin[arm]
+        assert np.allclose(kin.fk(pick.grasp.q[-1]) @ pick.T_tool_mesh, sc.parts[part].T_world_mesh, atol=2e-3)
+        place = mp.plan_place(arm, Holding(part, pick.T_tool_mesh, pick.width), target, sc, pick.q_end)
+        assert place.ok, (place.reason, place.message)
+        assert np.allclose(kin.fk(place.insert.q[-1]) @ pick.T_tool_mesh, target, atol=2e-3)
+        for t in all_trajs(pick) + all_trajs(place):
+            assert not check_limits(t, cell.limits)
+            assert t.duration >= t.bound - 1e-9
+        # the carry never collides, checked finely with the part attached
+        from m2s_ros.core.planning.collision import CollisionScene, HeldPart, OtherArm, table_body
+
+        held = HeldPart(sc.parts[part].body(), pick.T_tool_mesh)
+        held.body.T_world_body = np.eye(4)
+        others = [ScenePart(k, v.T_world_mesh, v.meshes).body() for k, v in sc.parts.items() if k != part]
+        other = [a for a in cell.arms if a != arm][0]
+        checker = CoalChecker(kin, CollisionScene([table_body(cell.table_size)] + others, held=held,
+                                                  gripper=pick.gripper_closed,
+                                                  other_arms=[OtherArm(mp.kin[other], [cell.arms[other].home])]))
+        assert not any(checker.in_collision(q) for q in densify(place.carry.q, 0.002))
+
+
+def test_unreachable_gives_reasons(planner):
+    cell, mp = planner
+    sc = scene(cell)
+    sc.parts["far"] = ScenePart("far", at([1.5, 0.0, 0.015], 0.0), [box([0.3, 0.03, 0.03])])
+    sc.parts["wide"] = ScenePart("wide", at([-0.1, -0.2, 0.1], 0.0), [box([0.3, 0.2, 0.2])])
+    q0 = cell.arms["left_arm"].home
+    assert mp.plan_pick("left_arm", "far", sc, q0).reason == "no_grasp"
+    assert mp.plan_pick("left_arm", "wide", sc, q0).reason == "no_grasp"
+    assert mp.plan_pick("left_arm", "nothing", sc, q0).reason == "unknown_part"
+    assert mp.plan_pick("middle_arm", "stick", sc, q0).reason == "unknown_arm"
+    T = np.eye(4)
+    T[:3, 3] = [1.2, 0.0, 0.3]
+    assert mp.plan_move("left_arm", sc, q0, goal_pose=T).reason == "no_ik"
+    bad = np.array([0.0, 1.5, -0.2, 0.0, 0.0, 0.0])  # into the table
+    assert mp.plan_move("left_arm", sc, q0, goal_joints=bad).reason == "goal_in_collision"
+    assert mp.plan_move("left_arm", sc, bad, goal_joints=q0).reason == "start_in_collision"
+
+
+def test_other_arm_motion_is_avoided(planner):
+    cell, mp = planner
+    sc = PlanningScene(arm_states={a: c.home for a, c in cell.arms.items()})
+    down = np.diag([1.0, -1.0, -1.0, 1.0])
+    T = down.copy()
+    T[:3, 3] = [0.0, 0.0, 0.25]
+    right = mp.plan_move("right_arm", sc, cell.arms["right_arm"].home, goal_pose=T)
+    assert right.ok, right.message
+    sc.arm_motions["right_arm"] = right.path  # the right arm is about to move there
+    left = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T)
+    assert not left.ok and left.reason == "goal_in_collision"
+    T2 = down.copy()
+    T2[:3, 3] = [-0.3, 0.25, 0.2]
+    left = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T2)
+    assert left.ok, left.message
