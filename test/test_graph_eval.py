@@ -164,3 +164,12 @@ def test_strict_scores_invalid_trees_as_missing(capsys) -> None:
     assert j["strict"] is True and j["invalid_predictions"] == 28
     assert j["success_rate"]["average"] == pytest.approx(29.41, abs=0.01)  # invalid trees never match exactly
     assert j["simple"]["f1"] < 51.63  # but lose the nodes they got right
+
+
+def test_graph_png_from_graph_json_to_a_file(tmp_path) -> None:
+    graph = {"schema": "assembly_graph", "ok": True, "item": "stool", "tree": [[0, 1], 2],
+             "parts": [{"id": 0, "name": "leg"}, {"id": 1, "name": "leg"}, {"id": 2, "name": "seat"}],
+             "equivalence": [[0, 1]], "provenance": {"backend": "annotated", "oracle": True}}
+    out = tmp_path / "graph.png"
+    png = draw_graph_png(graph, out)  # the executive's call
+    assert out.read_bytes() == png and png[:4] == b"\x89PNG"

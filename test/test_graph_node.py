@@ -85,3 +85,17 @@ def test_clean_errors(cell) -> None:
         assert "OPENAI_API_KEY" in r["error"]["message"]
     ok, msg = cell.call_trigger("/manual_planner/health")
     assert ok
+
+
+def test_item_folder_and_scene_path(cell, tmp_path) -> None:
+    from test_graph_planner import _stool_folder
+
+    d = _stool_folder(tmp_path)
+    reply = cell.call_json("/manual_planner/plan", {"item": str(d), "backend": "annotated",
+                                                    "scene_image": str(d / "manual" / "cover.png"),
+                                                    "publish": False}, timeout=60)
+    assert reply["tree"] == [[0, 1, 2], 3] and reply["equivalence"] == [[0, 1, 2]]
+    assert [s["parts"] for s in reply["steps"]] == [[0, 1, 2], [0, 1, 2, 3]]
+    r = cell.call_json("/manual_planner/plan", {"item": str(d), "scene_image": str(tmp_path / "nope.png")},
+                       check=False)
+    assert r["error"]["code"] == "bad_request" and "cannot read scene image" in r["error"]["message"]

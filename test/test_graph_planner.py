@@ -311,3 +311,62 @@ def test_prompts_ship_as_package_data() -> None:
 def test_unknown_backend() -> None:
     with pytest.raises(ValueError, match="unknown backend 'x'"):
         make_backend("x")
+
+
+@have_data
+def test_rejected_part_list_keeps_the_readable_names() -> None:
+    # the recorded Stage I reply for OLIVBLAD misses label 12; the re-ask has no recorded answer
+    rec = load_item("Misc/olivblad", IKEA)
+    b = make_backend("recorded", datasets=str(DATASETS))
+    with pytest.raises(PlannerError) as e:  # its recorded tree misses part 12 as well
+        plan_ikea_item(rec, b)
+    prov = e.value.provenance
+    assert prov["parts_error"] == "part list: labels missing: [12]"
+    from m2s_ros.core.graph.planner import _lenient_parts
+    parts = _lenient_parts(recorded("stage1_output.json", "Misc/olivblad"), 13)
+    assert parts[0].name == "long leg" and parts[12].name == "part 12"
+
+
+def test_null_content_reads_as_empty(server, key) -> None:
+    from m2s_ros.core.graph.planner import Message, VLMRequest
+
+    server.script = [("ok", None)]
+    b = backend(server, key)
+    assert b.complete(VLMRequest("tree", [Message("user", ["x"])])) == ""  # a null content reads as empty
+
+
+def _stool_folder(tmp_path: Path) -> Path:
+    d = tmp_path / "stool"
+    (d / "manual").mkdir(parents=True)
+    (d / "parts").mkdir()
+    img = png_bytes(np.full((8, 8, 3), 100, np.uint8))
+    for name in ("cover.png", "step_1.png", "step_2.png"):
+        (d / "manual" / name).write_bytes(img)
+    (d / "item.json").write_text(json.dumps({
+        "name": "stool", "family": "stool", "parts_ct": 4, "assembly_tree": [[0, 1, 2], 3],
+        "geometric_equivalence_relation": {"0": ["0", "1", "2"], "1": ["0", "1", "2"], "2": ["0", "1", "2"],
+                                           "3": ["3"]},
+        "part_names": {"0": "leg", "1": "leg", "2": "leg", "3": "seat"},
+        "steps": [{"step_id": 0, "parts": ["0", "1", "2"]}, {"step_id": 1, "parts": ["0,1,2", "3"]}]}))
+    return d
+
+
+def test_item_folder_with_a_rendered_manual(tmp_path, server, key) -> None:
+    from m2s_ros.core.graph.planner import folder_inputs
+
+    d = _stool_folder(tmp_path)
+    rec = load_item(d)
+    assert rec.part_names[3] == "seat" and rec.equivalence == [[0, 1, 2], [3]]
+    inp = folder_inputs(rec, d, with_images=True)
+    assert inp.cover_page and len(inp.step_images) == 2 and len(inp.manual_pages) == 3
+    inp.scene_image = inp.cover_page
+    server.script = [("ok", '[{"name": "leg", "label": 0}, {"name": "leg", "label": 1}, {"name": "leg", "label": 2},'
+                            ' {"name": "seat", "label": 3}]'), ("ok", "[]"), ("ok", "plan"), ("ok", "[[0, 1, 2], 3]")]
+    res = ManualPlanner(backend(server, key)).plan(inp)
+    assert res.provenance["equivalence_source"] == "item.json geometric_equivalence_relation"
+    assert res.to_json("stool")["equivalence"] == [[0, 1, 2]]
+    # annotated: the item's own steps
+    b = make_backend("annotated")
+    b.register(rec)
+    j = ManualPlanner(b).plan(folder_inputs(rec, d, with_images=False)).to_json("stool")
+    assert j["tree"] == [[0, 1, 2], 3] and [p["name"] for p in j["parts"]] == ["leg", "leg", "leg", "seat"]

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from m2s_ros.core.geometry import invert, transform_points
 from m2s_ros.core.model.checkpoint import load_model, save_checkpoint
-from m2s_ros.core.model.data import collate, synthetic_samples
+from m2s_ros.core.model.data import FLIPS, collate, symmetry_flips, synthetic_samples
 from m2s_ros.core.model.evaluate import aggregate, step_records
 from m2s_ros.core.model.inference import PoseEstimator
 from m2s_ros.core.model.losses import LossWeights, pose_loss
@@ -200,3 +200,27 @@ def test_inference_canonicalises_clouds_and_checks_input(tmp_path):
         est.estimate(image, [np.zeros((0, 3))])
     with pytest.raises(ValueError, match="image"):
         est.estimate(np.zeros((0,)), [cloud])
+
+
+def test_symmetry_flips_detects_symmetric_parts():
+    rng = np.random.default_rng(0)
+    box = rng.uniform(-1, 1, size=(512, 3)) * [0.3, 0.05, 0.02]          # symmetric about all principal planes
+    wedge = box.copy()
+    wedge[:, 1] += 0.3 * (wedge[:, 0] + 0.3) ** 2                          # bent: only the flip about x stays
+    flags = symmetry_flips(np.stack([box, wedge]).astype(np.float32))
+    assert flags[0].all()
+    assert flags[1, 0] and not flags[1, 1] and not flags[1, 3]
+
+
+def test_symmetry_aware_loss_accepts_flipped_target():
+    b = batch_of(2, 10, (3,))
+    pred = _gt_pred(b)
+    pred["R"] = pred["R"] @ torch.from_numpy(FLIPS[1])  # a 180-degree turn about the first principal axis
+    args = (b["T_cam_canon"], b["points"], b["mask"], b["equiv"], LossWeights(chamfer=0.0))
+    sym = torch.zeros(*b["mask"].shape, 4, dtype=torch.bool)
+    sym[..., 0] = True
+    plain, _, _ = pose_loss(pred, *args, sym=sym)
+    sym[..., 1] = True
+    aware, terms, _ = pose_loss(pred, *args, sym=sym)
+    assert float(plain) > 1.0 and float(aware) == pytest.approx(0.0, abs=1e-5)
+    assert aggregate(step_records(pred["R"], pred["t"], {**b, "sym": sym}))["all"]["GD_sym"] < 1e-3

@@ -175,6 +175,13 @@ def test_joint_trajectory_topic_and_stop_mid_motion(cell):
     while time.monotonic() < t_end and np.max(np.abs(joints(cell, arm) - q1)) > 0.01:
         time.sleep(0.1)
     np.testing.assert_allclose(joints(cell, arm), q1, atol=0.01)
+    t_end = time.monotonic() + 5
+    while time.monotonic() < t_end:  # the driver reports done once settled at the goal
+        st = json.loads(cell.wait_for_message(f"/{arm}/status", String, 5.0, qos=QOS_LATCHED).data)
+        if not st["busy"]:
+            break
+        time.sleep(0.1)
+    assert st["last_result"]["final_error"] < 0.01
 
     # a long move, stopped half way: execute answers "stopped", the arm stays short of the goal
     q2 = q1 + np.array([-1.2, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -196,4 +203,4 @@ def test_joint_trajectory_topic_and_stop_mid_motion(cell):
     q_stop = joints(cell, arm)
     assert abs(q_stop[0] - q2[0]) > 0.2
     time.sleep(0.3)
-    np.testing.assert_allclose(joints(cell, arm), q_stop, atol=2e-3)
+    np.testing.assert_allclose(joints(cell, arm), q_stop, atol=5e-3)

@@ -23,7 +23,7 @@ train:
   lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 10          # minutes of training steps on the 2-core CPU; the cosine follows this clock
+  time_budget_min: 11          # minutes of training steps on the 2-core CPU; the cosine follows this clock
   max_steps: null
   grad_clip: 1.0
   log_every: 20

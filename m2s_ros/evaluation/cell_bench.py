@@ -63,7 +63,6 @@ def headless_rtf(seconds: float = 2.0) -> float:
 
 
 def run_bench(calls: int = 200, moves: int = 4, domain_id: int = 57) -> dict[str, Any]:
-    from diagnostic_msgs.srv import AddDiagnostics
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
 
@@ -71,7 +70,6 @@ def run_bench(calls: int = 200, moves: int = 4, domain_id: int = 57) -> dict[str
     from m2s_ros.ros.framework import JSON_SRV, QOS_LATCHED, dumps
     from m2s_ros.ros.testing import running_cell
 
-    assert JSON_SRV is AddDiagnostics
     cell_cfg = CellConfig.load()
     arm = cell_cfg.arms["left_arm"]
     res: dict[str, Any] = {"calls": calls, "moves": moves}
@@ -96,7 +94,8 @@ def run_bench(calls: int = 200, moves: int = 4, domain_id: int = 57) -> dict[str
             finals.append(r["final_error"])
             maxes.append(r["max_tracking_error"])
             q = q1
-        res["tracking"] = {"final_error_max_rad": float(np.max(finals)), "final_error_median_rad": float(np.median(finals)),
+        res["tracking"] = {"final_error_max_rad": float(np.max(finals)),
+                           "final_error_median_rad": float(np.median(finals)),
                            "max_tracking_error_rad": float(np.max(maxes)),
                            "max_tracking_error_median_rad": float(np.median(maxes))}
         msg = cell.wait_for_message("/left_arm/status", String, 5.0, qos=QOS_LATCHED)

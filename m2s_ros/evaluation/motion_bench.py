@@ -92,7 +92,7 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
 
     seed_ompl(cell.seed)
     mp = MotionPlanner(cell, params, checker=checker)
-    ok, plan_ms, rrt_ms, q_ms, lengths, ratios, reasons = 0, [], [], [], [], [], {}
+    ok, plan_ms, rrt_ms, q_ms, lengths, ratios, reasons, durations = 0, [], [], [], [], [], {}, []
     for q in queries:
         scene = PlanningScene({k: ScenePart(k, T, [v]) for k, (v, T) in q.parts.items()},
                               arm_states={a: c.home for a, c in cell.arms.items()})
@@ -109,6 +109,7 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
                 lengths.append(r.stats["path_length"])
             if r.ok and r.stats.get("bound", 0) > 0:
                 ratios.append(r.stats["duration"] / r.stats["bound"])
+                durations.append((r.stats["duration"], r.stats["bound"]))
         if pick.ok and res.ok:
             ok += 1
         else:
@@ -124,7 +125,10 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
         "checks_per_s": mp.stats["checks"] / mp.stats["check_s"] if mp.stats["check_s"] else 0.0,
         "check_us": 1e6 * mp.stats["check_s"] / max(1, mp.stats["checks"]),
         "path_length": pct(lengths, 50),
-        "duration_ratio": pct(ratios, 50),
+        # total duration / total time-optimal bound over every planned pick and place (1 = time-optimal)
+        "duration_ratio": float(sum(d for d, _ in durations) / sum(b for _, b in durations)) if durations else float("nan"),
+        "duration_ratio_max": float(max(ratios)) if ratios else float("nan"),
+        "duration_s": pct([d for d, _ in durations], 50),
         "failures": reasons,
     }
 
@@ -163,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(rows))
     if a.json:
         out = {k: coal_r[k] for k in ("success", "plan_ms", "checks_per_s", "duration_ratio")}
-        out.update({k: coal_r[k] for k in ("queries", "rrt_ms", "query_ms", "check_us", "path_length", "failures")})
+        out.update({k: coal_r[k] for k in ("queries", "rrt_ms", "query_ms", "check_us", "path_length", "duration_ratio_max",
+                                           "duration_s", "failures")})
         out["pybullet"] = {k: v for k, v in pb_r.items() if k != "checker"} if pb_r else {}
         print(json.dumps(out))
     return 0

@@ -103,6 +103,7 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
     rows: list[dict[str, Any]] = []
     seconds: list[float] = []
     per_trial = []
+    cpu: list[float] = []
     false_pos = 0
     with tempfile.TemporaryDirectory(prefix="m2s_perception_eval_") as tmp, SceneRenderer(cell.camera, cell.table_size) as r:
         idents: dict[str, tuple[Identifier, list[dict[str, Any]]]] = {}
@@ -133,8 +134,10 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
             view = r.render([(s["meshes"][0]["path"], lay[s["id"]]) for s in present])
             rng = np.random.default_rng(seed * 7919 + t)
             depth = apply_depth_noise(view.depth, view.K, rng) if noise else view.depth
+            c0 = time.process_time()
             res = ident.detect(depth, view.K, view.T_world_optical,
                                segmentation=view.segmentation if oracle else None)
+            cpu.append(time.process_time() - c0)
             seconds.append(res.seconds)
             groups = {s["id"]: int(item.equivalence[int(s["id"])]) for s in specs}
             trial_rows = match_errors(res, ident.bodies, lay, groups)
@@ -162,6 +165,7 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
         "seconds": round(float(np.mean(seconds)) if seconds else float("nan"), 3),
     }
     return {"summary": summary, "trials": per_trial, "parts": len(rows), "false_positives": false_pos,
+            "cpu_seconds": round(float(np.mean(cpu)) if cpu else float("nan"), 3),
             "noise": noise, "oracle": oracle}
 
 
@@ -188,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  rotation        median {s['rot_deg']['median']:.2f} deg, p95 {s['rot_deg']['p95']:.2f} deg"
               f"   (target median <= {TARGET['rot_deg']} deg, modulo symmetry)")
         print(f"  false positives {out['false_positives']} (detections of parts left off the table)")
-        print(f"  runtime         {s['seconds']:.2f} s per capture (wall clock, this machine's load included)")
+        print(f"  runtime         {s['seconds']:.2f} s per capture (wall clock, this machine's load included; "
+              f"{out['cpu_seconds']:.2f} s CPU, all threads)")
     if args.json:
         print(json.dumps(s))
     return 0

@@ -8,7 +8,8 @@ whose mean component CD < 0.01), per family and `all`, after the best assignment
 Without --checkpoint: the shipped models, `m2s_ros/assets/models/pose_<method>.pt` (at least `pose_ours.pt`); a
 method whose checkpoint is absent is left out. A checkpoint's method is its model variant unless given as
 METHOD=PATH. `--json`: the last line is one JSON object {method: {family: {GD, RMSE, CD, PA, PA_step}}}; training
-time and steps per method are in the table (and under `"_meta"` with --meta).
+time and steps per method are in the table (and under `"_meta"` with --meta). `GD_sym` (extra): GD up to the PCA
+sign flips under which the part's cloud is symmetric (the rotations that give the same shape).
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from m2s_ros.core.model.inference import DEFAULT_CHECKPOINT
 log = logging.getLogger(__name__)
 
 METHODS = ("ours", "mean_max", "no_image", "no_permutation")
-METRICS = ("GD", "RMSE", "CD", "PA", "PA_step")
+METRICS = ("GD", "RMSE", "CD", "PA", "PA_step", "GD_sym")
 LABELS = {"ours": "Ours", "mean_max": "Mean-Max Pool", "no_image": "w/o image", "no_permutation": "w/o permutations"}
 
 
@@ -88,15 +89,15 @@ def evaluate_checkpoints(checkpoints: dict[str, Path], data: str | Path, split: 
 
 def format_table(results: dict[str, Any], meta: dict[str, Any]) -> str:
     """Markdown table: one row per method and family."""
-    lines = ["| method | family | steps | components | GD (rad) | RMSE (m) | CD (m^2) | PA | PA_step | trained |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | family | steps | components | GD (rad) | GD_sym (rad) | RMSE (m) | CD (m^2) | PA | PA_step "
+             "| trained |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for method, fams in results.items():
         mt = meta.get(method, {})
         tt = mt.get("train_time_s")
         trained = f"{tt / 60:.1f} min, {mt.get('samples_seen')} samples" if tt is not None else "?"
         for fam, m in fams.items():
             lines.append(f"| {LABELS.get(method, method)} | {fam} | {m['n_steps']} | {m['n_components']} | "
-                         f"{m['GD']:.3f} | {m['RMSE']:.3f} | {m['CD']:.4f} | {m['PA']:.3f} | {m['PA_step']:.3f} | "
+                         f"{m['GD']:.3f} | {m['GD_sym']:.3f} | {m['RMSE']:.3f} | {m['CD']:.4f} | {m['PA']:.3f} | {m['PA_step']:.3f} | "
                          f"{trained if fam == 'all' else ''} |")
     return "\n".join(lines)
 

@@ -76,6 +76,8 @@ class ManualPlannerNode(M2SNode):
     # -- request handling -----------------------------------------------------------------------------------------
     def _scene_png(self, req: dict[str, Any]) -> bytes | None:
         spec = req.get("scene_image") or {}
+        if isinstance(spec, str):  # a bare path, as the executive sends it
+            spec = {"path": spec}
         if "path" in spec:
             try:
                 return Path(spec["path"]).read_bytes()

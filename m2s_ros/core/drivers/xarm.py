@@ -70,8 +70,8 @@ class XArmBackend(ArmDriverBackend):
     def _check(self, code: Any, what: str) -> None:
         c = code[0] if isinstance(code, (tuple, list)) else code
         if c != 0:
-            raise DriverError(ErrorCode.COMMAND_FAILED, f"{what} returned code {c} "
-                              f"(error {getattr(self.api, 'error_code', '?')}, warn {getattr(self.api, 'warn_code', '?')})")
+            err, warn = getattr(self.api, "error_code", "?"), getattr(self.api, "warn_code", "?")
+            raise DriverError(ErrorCode.COMMAND_FAILED, f"{what} returned code {c} (error {err}, warn {warn})")
 
     def _require(self) -> Any:
         if self.api is None or not getattr(self.api, "connected", False):
@@ -114,7 +114,8 @@ class XArmBackend(ArmDriverBackend):
         if self._reads % self.gripper_read_every == 1 or self.gripper_read_every == 1:
             gcode, pulse = self.api.get_gripper_position()
             if gcode == 0 and pulse is not None:
-                self._gripper_frac = gripper_pulse_to_rad(pulse, self.limits.gripper_closed) / self.limits.gripper_closed
+                closed = self.limits.gripper_closed
+                self._gripper_frac = gripper_pulse_to_rad(pulse, closed) / closed
         return JointReading(pos, vel, self._gripper_frac, time.monotonic())
 
     def send_joint_setpoint(self, positions: np.ndarray, velocities: np.ndarray | None = None) -> np.ndarray:

@@ -109,11 +109,13 @@ def _bench(a: argparse.Namespace) -> dict:
 
     items = [generate_item(f, 11) for f in FAMILIES]
     render_item(items[0], size=a.size)  # warm-up
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(a.n):
         render_item(items[k % len(items)], seed=k, size=a.size)
-    dt = time.perf_counter() - t0
-    return {"size": a.size, "images": a.n, "seconds": round(dt, 3), "images_per_second": round(a.n / dt, 2)}
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    # CPU time too: on a shared machine wall time depends on the other processes
+    return {"size": a.size, "images": a.n, "seconds": round(dt, 3), "images_per_second": round(a.n / dt, 2),
+            "cpu_seconds": round(dc, 3), "images_per_cpu_second": round(a.n / max(dc, 1e-9), 2)}
 
 
 def main(argv: list[str] | None = None) -> int:

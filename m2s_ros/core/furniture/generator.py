@@ -311,8 +311,6 @@ def _bench(b: _Builder) -> tuple[list, dict]:
         b.connect(extra[0], legs[0], legs[2]); b.connect(extra[1], legs[1], legs[3])
     frames = [[legs[0], legs[1], cross[0]], [legs[2], legs[3], cross[1]]]
     tree = [[*frames, *extra], *slats] if extra else [*frames, *slats]
-    if len(tree) == 2 and n == 1 and not extra:
-        tree = [*frames, *slats]
     return tree, {"length": L, "slats": n, "leg_style": style}
 
 
@@ -322,8 +320,7 @@ def _shelf(b: _Builder) -> tuple[list, dict]:
     t = b.u(0.016, 0.02)
     sides = [b.add(f"side_{k}", b.proto("box", t, D, Hh), _T((sx * (W / 2 - t / 2), 0, Hh / 2)))
              for k, sx in enumerate((-1, 1))]
-    n = int(np.clip(round(Hh / 0.25), 2, 4)) + int(b.rng.integers(0, 2)) - 0
-    n = int(np.clip(n, 2, 4))
+    n = int(np.clip(np.clip(round(Hh / 0.25), 2, 4) + int(b.rng.integers(0, 2)), 2, 4))  # taller: more boards
     ts = b.u(0.016, 0.02)
     bl = W - 2 * t + 2 * EMBED
     skey = b.proto("box", bl, D - b.u(0.004, 0.02), ts)

@@ -60,10 +60,9 @@ def look_rotation(azimuth: float, elevation: float, up: np.ndarray) -> np.ndarra
     """R_cam_world of a camera looking at the origin from azimuth `azimuth` (radians, about `up`) and polar angle
     `elevation` (radians from the zenith). Image y points down along the projected up axis."""
     up = np.asarray(up, float) / np.linalg.norm(up)
-    # a right-handed basis (e1, e2, up) of the item frame; for z up it is (x, y, z)
-    e1 = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
-    if abs(up[1]) > 0.9:  # y up (IKEA-Manual): azimuth measured in the z-x plane
-        e1 = np.array([0, 0, 1.0])
+    # a right-handed basis (e1, e2, up): for z up (x, y, z); for y up (IKEA-Manual) (z, x, y)
+    k = int(np.argmax(np.abs(up)))
+    e1 = np.eye(3)[(k + 1) % 3]
     e1 = e1 - up * (e1 @ up)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
@@ -352,16 +351,60 @@ def render_cover(item: Item, seed: int = 0, page_size: tuple[int, int] = PAGE_SI
     return page
 
 
+def step_drawing(item: Item, comps: Sequence[Sequence[int]], seed: int = 0, size: int = DEFAULT_SIZE,
+                 explode: float = 0.0) -> tuple[np.ndarray, Camera, list[tuple[np.ndarray, np.ndarray]]]:
+    """One step drawn from the seed's view: the components in assembled pose, or with `explode` > 0 the
+    components other than the largest (the base) pulled away from it by `explode` x the step's size.
+
+    Returns the drawing, its camera and, per moved component, (pixel where it is drawn, pixel where it goes).
+    """
+    parts = sorted(p for c in comps for p in c)
+    areas = [sum(float(item.meshes[p].area) for p in c) for c in comps]
+    base = int(np.argmax(areas))
+    joined = [item.meshes[p] for p in parts]
+    c_all = surface_centroid(joined)
+    c_base = surface_centroid([item.meshes[p] for p in comps[base]])
+    lo = np.min([m.bounds[0] for m in joined], axis=0)
+    hi = np.max([m.bounds[1] for m in joined], axis=0)
+    span = float(np.linalg.norm(hi - lo))
+    meshes, ids, moves = [], [], []
+    for k, c in enumerate(comps):
+        shift = np.zeros(3)
+        cc = surface_centroid([item.meshes[p] for p in c])
+        if explode > 0 and k != base:
+            d = cc - c_base
+            d = d / n if (n := np.linalg.norm(d)) > 1e-6 else item.up
+            shift = explode * span * d
+            moves.append((cc + shift, cc))
+        for p in c:
+            m = item.meshes[p]
+            meshes.append(trimesh.Trimesh(m.vertices + shift, m.faces, process=False) if explode > 0 else m)
+            ids.append(p)
+    az, el = sample_view(np.random.default_rng(seed))
+    cam = fit_camera(meshes, az, el, item.up, size=size, center=c_all if explode <= 0 else None)
+    img = render_meshes(meshes, cam, part_ids=ids)
+    pix = [(cam.project_world(a[None])[0][0], cam.project_world(b[None])[0][0]) for a, b in moves]
+    return img, cam, pix
+
+
 def render_step_page(item: Item, step_index: int, seed: int = 0, page_size: tuple[int, int] = PAGE_SIZE,
-                     steps: list[list[list[int]]] | None = None) -> np.ndarray:
-    """Step page: the step's joined result drawn in assembled pose, with a step-number box (1-based)."""
+                     steps: list[list[list[int]]] | None = None, explode: float = 0.3) -> np.ndarray:
+    """Step page: the step's components, the new ones pulled away from the base with arrows to where they go
+    (`explode` = 0 draws the joined result), all from the item's one manual view, and a step-number box."""
     steps = steps if steps is not None else item.tree_steps()
     comps = steps[step_index]
-    parts = sorted(p for c in comps for p in c)
     H, W = page_size
     page = np.full((H, W), 255, np.uint8)
     s = int(min(H * 0.85, W * 0.85))
-    _paste_centered(page, render_item(item, parts=parts, seed=seed + 1000 * (step_index + 1), size=s), int(H * 0.1))
+    img, _, moves = step_drawing(item, comps, seed=seed, size=s, explode=explode)
+    top = int(H * 0.1)
+    _paste_centered(page, img, top)
+    ox = (W - s) // 2
+    for a, b in moves:  # arrow from the drawn component towards its place, stopping short of both
+        a2, b2 = a + 0.25 * (b - a), a + 0.75 * (b - a)
+        if np.linalg.norm(b2 - a2) > 8:
+            cv2.arrowedLine(page, (int(a2[0]) + ox, int(a2[1]) + top), (int(b2[0]) + ox, int(b2[1]) + top), 0,
+                            max(1, H // 400), cv2.LINE_AA, tipLength=0.2)
     bw = int(H * 0.09)
     x0, y0 = int(W * 0.04), int(H * 0.04)
     cv2.rectangle(page, (x0, y0), (x0 + bw, y0 + bw), 0, max(2, H // 300))
@@ -373,7 +416,8 @@ def render_step_page(item: Item, step_index: int, seed: int = 0, page_size: tupl
     return page
 
 
-def render_manual(item: Item, out_dir: str | Path, seed: int = 0, page_size: tuple[int, int] = PAGE_SIZE) -> list[Path]:
+def render_manual(item: Item, out_dir: str | Path, seed: int = 0, page_size: tuple[int, int] = PAGE_SIZE,
+                  explode: float = 0.3) -> list[Path]:
     """Write `cover.png` and `step_K.png` (K = 1..) for the item's tree steps; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -382,7 +426,7 @@ def render_manual(item: Item, out_dir: str | Path, seed: int = 0, page_size: tup
     steps = item.tree_steps()
     for k in range(len(steps)):
         p = out / f"step_{k + 1}.png"
-        cv2.imwrite(str(p), render_step_page(item, k, seed=seed, page_size=page_size, steps=steps))
+        cv2.imwrite(str(p), render_step_page(item, k, seed=seed, page_size=page_size, steps=steps, explode=explode))
         paths.append(p)
     return paths
 

@@ -3,7 +3,8 @@ equivalent parts linked by dashed arcs under the leaves."""
 from __future__ import annotations
 
 import io
-from typing import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Mapping, Sequence
 
 import matplotlib
 
@@ -47,9 +48,24 @@ def _layout(tree: Nested) -> tuple[dict[int, Point], list[tuple[Point, Point]], 
     return leaf_xy, edges, [(x, y, i) for i, (x, y, _) in enumerate(ranked)], top
 
 
-def draw_graph_png(tree: Nested, names: Mapping[int, str] | None = None,
-                   equivalence: Sequence[Sequence[int]] = (), title: str = "", dpi: int = 110) -> bytes:
-    """PNG bytes of the drawing."""
+def draw_graph_png(tree: Nested | Mapping[str, Any], names: Mapping[int, str] | str | Path | None = None,
+                   equivalence: Sequence[Sequence[int]] = (), title: str = "", dpi: int = 110,
+                   *, path: str | Path | None = None) -> bytes:
+    """PNG bytes of the drawing of ``tree`` (nested lists) with leaf ``names`` and ``equivalence`` links.
+
+    Also accepts an assembly_graph JSON in place of the tree (names and equivalence are then read from it), and a
+    file path in place of ``names`` or as ``path``: the PNG is then written there as well.
+    """
+    if isinstance(names, (str, Path)):
+        path, names = names, None
+    if isinstance(tree, Mapping):
+        graph = tree
+        tree = graph["tree"]
+        names = names or {int(p["id"]): str(p.get("name", "")) for p in graph.get("parts", [])}
+        equivalence = equivalence or graph.get("equivalence", [])
+        if not title:
+            prov = graph.get("provenance", {})
+            title = f"{graph.get('item', '')} ({prov.get('backend', '?')}{', oracle' if prov.get('oracle') else ''})"
     names = names or {}
     leaf_xy, edges, inner, top = _layout(tree)
     n_leaves = max(1, len(leaf_xy))
@@ -79,4 +95,7 @@ def draw_graph_png(tree: Nested, names: Mapping[int, str] | None = None,
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
-    return buf.getvalue()
+    data = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data

@@ -525,8 +525,8 @@ def ikea_inputs(rec: ItemRecord, *, with_images: bool, dataset_dir: Path | None 
 
 
 def folder_inputs(rec: ItemRecord, item_dir: Path, *, with_images: bool) -> PlanInputs:
-    """Planner inputs for an item folder: the manual as page images ``<item>/manual/page_*.png`` and step images
-    ``<item>/manual/step_*.png`` (a generated manual), the scene image supplied by the caller."""
+    """Planner inputs for an item folder. The manual is ``<item>/manual/``: ``cover.png`` and ``step_K.png``
+    (K = 1.., as the furniture renderer writes them), or ``page_N.png`` pages; the scene image is the caller's."""
     equiv = rec.equivalence if any(len(g) > 1 for g in rec.equivalence) else None
     inputs = PlanInputs(item=rec.ref, n_parts=rec.parts_ct, equivalence=equiv,
                         equivalence_source="item.json geometric_equivalence_relation" if equiv else "",
@@ -534,11 +534,13 @@ def folder_inputs(rec: ItemRecord, item_dir: Path, *, with_images: bool) -> Plan
     if with_images:
         mdir = item_dir / "manual"
         key = lambda q: int("".join(ch for ch in q.stem if ch.isdigit()) or 0)  # noqa: E731
+        cover = mdir / "cover.png"
         pages = sorted(mdir.glob("page_*.png"), key=key)
         steps = sorted(mdir.glob("step_*.png"), key=key)
-        inputs.manual_pages = [q.read_bytes() for q in pages]
-        inputs.cover_page = inputs.manual_pages[0] if inputs.manual_pages else None
+        inputs.cover_page = cover.read_bytes() if cover.exists() else (pages[0].read_bytes() if pages else None)
         inputs.step_images = [q.read_bytes() for q in steps]
+        inputs.manual_pages = ([q.read_bytes() for q in pages] if pages
+                               else ([inputs.cover_page] if inputs.cover_page else []) + inputs.step_images)
     return inputs
 
 

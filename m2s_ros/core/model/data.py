@@ -9,6 +9,7 @@ not change under rigid motion), and batches are cut from that.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -58,6 +59,39 @@ def subsample_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np
     return out
 
 
+# the proper sign flips of a PCA frame: each maps the canonical axes onto themselves up to sign
+FLIPS = np.array([np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])], np.float32)
+
+
+@torch.no_grad()
+def symmetry_flips(points: np.ndarray, factor: float = 4.0, chunk: int = 64, max_points: int = 256) -> np.ndarray:
+    """(C, 4) bool: which PCA sign flips map each canonical cloud (C, N, 3) onto itself.
+
+    The PCA frame's axis signs come from the third moment, which is sampling noise for a part symmetric about its
+    principal planes (most boards, legs and dowels): the target rotation is then only defined up to these flips.
+    A flip counts when the Chamfer distance of the cloud to its flipped copy is within `factor` times the mean
+    squared nearest-neighbour spacing of the cloud (about twice the sampling noise of two independent samplings).
+    Clouds are thinned by a stride to at most `max_points` (a 4x saving at 512 points; every part keeps points).
+    """
+    pts = torch.as_tensor(np.asarray(points, np.float32))
+    if pts.shape[1] > max_points:
+        pts = pts[:, :: int(np.ceil(pts.shape[1] / max_points))]
+    flips = torch.from_numpy(FLIPS)
+    out = torch.zeros(len(pts), len(FLIPS), dtype=torch.bool)
+    out[:, 0] = True
+    for s in range(0, len(pts), chunk):
+        X = pts[s:s + chunk]
+        d = torch.cdist(X, X, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
+        d.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+        spacing2 = d.min(-1).values.mean(-1)
+        for k in range(1, len(FLIPS)):
+            Y = X @ flips[k]
+            e = torch.cdist(X, Y, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
+            cd = e.min(-1).values.mean(-1) + e.min(-2).values.mean(-1)
+            out[s:s + chunk, k] = cd <= factor * spacing2
+    return out.numpy()
+
+
 @dataclass
 class StepSample:
     image: torch.Tensor          # (1, S, S) float16, ink = 1
@@ -66,16 +100,32 @@ class StepSample:
     equiv: torch.Tensor          # (C,) int64
     family: str
     item_id: str
+    sym: torch.Tensor | None = None  # (C, 4) bool: PCA sign flips that map each cloud onto itself
 
 
-def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: int) -> StepSample:
-    """One dataset sample (contract dict) -> a StepSample ready for batching."""
+def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: int,
+                   sym_cache: dict[bytes, np.ndarray] | None = None) -> StepSample:
+    """One dataset sample (contract dict) -> a StepSample ready for batching.
+
+    sym_cache: symmetry flags by cloud bytes; the dataset shares clouds between a division's cameras, so this
+    computes them once per division."""
     def arr(v: Any) -> np.ndarray:
         return v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
 
     rng = np.random.default_rng(seed)
-    pts = subsample_points(arr(raw["points"]), n_points, rng)
+    raw_pts = np.ascontiguousarray(arr(raw["points"]), dtype=np.float32)
+    syms = []
+    for cloud in raw_pts:
+        key = cloud.tobytes()
+        flags = sym_cache.get(key) if sym_cache is not None else None
+        if flags is None:
+            flags = symmetry_flips(cloud[None])[0]
+            if sym_cache is not None:
+                sym_cache[key] = flags
+        syms.append(flags)
+    pts = subsample_points(raw_pts, n_points, rng)
     return StepSample(
+        sym=torch.from_numpy(np.stack(syms)),
         image=prepare_image(arr(raw["image"]), image_size).to(torch.float16),
         points=torch.from_numpy(pts),
         T_cam_canon=torch.from_numpy(arr(raw["T_cam_canon"]).astype(np.float32)),
@@ -94,8 +144,12 @@ def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
     T = torch.eye(4).repeat(B, C, 1, 1)
     equiv = torch.full((B, C), -1, dtype=torch.long)
     mask = torch.zeros(B, C, dtype=torch.bool)
+    sym = torch.zeros(B, C, len(FLIPS), dtype=torch.bool)
+    sym[..., 0] = True
     for b, s in enumerate(samples):
         c = len(s.equiv)
+        if s.sym is not None:
+            sym[b, :c] = s.sym
         points[b, :c] = s.points
         T[b, :c] = s.T_cam_canon
         equiv[b, :c] = s.equiv
@@ -104,7 +158,7 @@ def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
     pad_ids = -1 - torch.arange(C).expand(B, C)
     equiv = torch.where(mask, equiv, pad_ids)
     return {"image": torch.stack([s.image for s in samples]).float(), "points": points, "T_cam_canon": T,
-            "equiv": equiv, "mask": mask, "family": [s.family for s in samples],
+            "equiv": equiv, "mask": mask, "sym": sym, "family": [s.family for s in samples],
             "item_id": [s.item_id for s in samples]}
 
 
@@ -119,7 +173,17 @@ def load_split(root: str | Path, split: str, image_size: int, n_points: int, see
     if progress:
         from tqdm import tqdm
         order = tqdm(order, desc=f"load {split}", unit="sample", leave=False)
-    out = [to_step_sample(ds[i], image_size, n_points, seed * 1_000_003 + i) for i in order]
+    cache: dict[bytes, np.ndarray] = {}
+    data = getattr(ds, "data", None)
+    if isinstance(data, dict) and "clouds" in data and "comp_cloud" in data:
+        # the shards store each division's clouds once: flag them all in one batched pass
+        rows = np.unique(data["comp_cloud"][: int(np.sum(data["comp_count"][:n]))])
+        t0 = time.perf_counter()
+        flags = symmetry_flips(data["clouds"][rows])
+        cache = {np.ascontiguousarray(data["clouds"][r], dtype=np.float32).tobytes(): f for r, f in zip(rows, flags)}
+        log.info("symmetry flags of %d clouds in %.0f s", len(rows), time.perf_counter() - t0)
+    get = getattr(ds, "sample_numpy", ds.__getitem__)  # numpy access skips a torch round trip when offered
+    out = [to_step_sample(get(i), image_size, n_points, seed * 1_000_003 + i, cache) for i in order]
     log.info("loaded %d %s samples from %s", len(out), split, root)
     return out
 
@@ -132,6 +196,7 @@ def synthetic_samples(n: int, seed: int = 0, image_size: int = 128, n_points: in
 
     rng = np.random.default_rng(seed)
     out = []
+    cache: dict[bytes, np.ndarray] = {}
     for k in range(n):
         C = int(rng.choice(components))
         # group 0: a unique part; group 1: identical copies (like legs)
@@ -158,5 +223,5 @@ def synthetic_samples(n: int, seed: int = 0, image_size: int = 128, n_points: in
             img[max(0, v - 2):v + 3, max(0, u - 2):u + 3] = 0
         raw = {"image": img, "points": np.stack(clouds), "T_cam_canon": np.stack(T).astype(np.float32),
                "equiv": np.array(equiv), "family": "synthetic", "item_id": f"syn{k // 4}"}
-        out.append(to_step_sample(raw, image_size, n_points, seed + k))
+        out.append(to_step_sample(raw, image_size, n_points, seed + k, cache))
     return out

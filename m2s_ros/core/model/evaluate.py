@@ -2,7 +2,8 @@
 
 Per component, after the best assignment among equivalent components (the one that minimises the step's total
 Chamfer distance):
-- GD: geodesic rotation error (radians);
+- GD: geodesic rotation error (radians); GD_sym: the same up to the PCA sign flips the part is symmetric under
+  (a board or a leg turned 180 degrees about a principal axis has the same shape);
 - translation error ||t - t*|| (RMSE over components is reported);
 - CD: Chamfer distance between the cloud placed by the prediction and by the target: squared distances, mean over
   points, summed over both directions (metres squared);
@@ -48,13 +49,23 @@ def step_records(R: torch.Tensor, t: torch.Tensor, batch: dict[str, Any]) -> lis
     perm = torch.as_tensor(match_components(cd.numpy(), mask.numpy(), equiv.numpy()))
     idx = torch.arange(B)[:, None]
     cd_m = cd[idx, torch.arange(C)[None, :], perm]
-    gd = rotation_error(R, Rg[idx, perm])
+    Rg_m = Rg[idx, perm]
+    gd = rotation_error(R, Rg_m)
+    # the same error up to the PCA sign flips each cloud is symmetric under (rotations that give the same shape)
+    flips = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]], dtype=R.dtype)
+    gd_all = rotation_error(R[..., None, :, :], Rg_m[..., None, :, :] * flips[:, None, :])
+    sym = batch.get("sym")
+    if sym is None:
+        sym = torch.zeros(B, C, 4, dtype=torch.bool)
+        sym[..., 0] = True
+    gd_sym = gd_all.masked_fill(~sym, float("inf")).min(-1).values
     te = (t - tg[idx, perm]).double().norm(dim=-1)
     out = []
     for b in range(B):
         v = mask[b]
         out.append({"family": batch["family"][b], "item_id": batch["item_id"][b],
-                    "cd": cd_m[b, v].tolist(), "gd": gd[b, v].tolist(), "te": te[b, v].tolist()})
+                    "cd": cd_m[b, v].tolist(), "gd": gd[b, v].tolist(), "gd_sym": gd_sym[b, v].tolist(),
+                    "te": te[b, v].tolist()})
     return out
 
 
@@ -86,9 +97,10 @@ def aggregate(records: Sequence[dict[str, Any]], threshold: float = PA_THRESHOLD
         rs = groups[fam]
         cd = np.concatenate([r["cd"] for r in rs])
         gd = np.concatenate([r["gd"] for r in rs])
+        gd_sym = np.concatenate([r.get("gd_sym", r["gd"]) for r in rs])
         te = np.concatenate([r["te"] for r in rs])
         step_ok = [float(np.mean(r["cd"]) < threshold) for r in rs]
-        out[fam] = {"GD": float(gd.mean()), "RMSE": float(np.sqrt(np.mean(te ** 2))), "CD": float(cd.mean()),
+        out[fam] = {"GD": float(gd.mean()), "GD_sym": float(gd_sym.mean()), "RMSE": float(np.sqrt(np.mean(te ** 2))), "CD": float(cd.mean()),
                     "PA": float(np.mean(cd < threshold)), "PA_step": float(np.mean(step_ok)),
                     "n_steps": len(rs), "n_components": int(len(cd))}
     return out

@@ -1,11 +1,11 @@
 """Training losses of the pose network, minimised over permutations of equivalent components.
 
 Per component c with canonical cloud X_c, predicted pose (R, t) and target pose (R*, t*):
-- rotation: geodesic angle between R and R* (radians);
+- rotation: geodesic angle between R and R* (radians), R* up to the PCA sign flips the cloud is symmetric under;
 - translation: ||t - t*||^2;
 - Chamfer: squared nearest-neighbour distances, mean over points, summed over both directions, between R X_c + t and
   R* X_c + t*;
-- point MSE: mean over points of ||(R x + t) - (R* x + t*)||^2 (same points, known correspondence);
+- point MSE: mean over points of ||(R x + t) - (R* x + t*)||^2 (same points, known correspondence; same flip);
 - equivalence: for each pair of equivalent components, relu(d* - d) with d the distance between their predicted
   centres and d* the target distance: zero at the target, it grows as equivalent components collapse onto each other.
 Weights 1, 1, 1, 20, 0.1 by default. Assigning predictions to targets within an equivalence group is a linear
@@ -56,6 +56,32 @@ def apply_pose(R: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tenso
     return X @ R.transpose(-1, -2) + t[..., None, :]
 
 
+_FLIPS = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+
+
+def flip_terms(R: torch.Tensor, t: torch.Tensor, Rg: torch.Tensor, tg: torch.Tensor, X: torch.Tensor,
+               allowed: torch.Tensor | None, w: "LossWeights") -> tuple[torch.Tensor, torch.Tensor]:
+    """(rotation, point-MSE) terms (...) against the best allowed symmetry flip of the target.
+
+    R, Rg (..., 3, 3); t, tg (..., 3); X (..., N, 3); allowed (..., 4) bool (flip 0, the identity, always allowed)
+    or None for no symmetry. A flip F = diag(+-1, +-1, +-1) of the PCA frame that maps the cloud onto itself gives
+    the same placed shape, so the target pose is only defined up to it: the terms take the best one (chosen
+    without gradient, as the permutation is).
+    """
+    if allowed is None or not bool(allowed[..., 1:].any()):
+        return geodesic(R, Rg), (apply_pose(R, t, X) - apply_pose(Rg, tg, X)).pow(2).sum(-1).mean(-1)
+    F = _FLIPS.to(Rg.dtype).to(Rg.device)                      # (4, 3): column signs
+    Rf = Rg[..., None, :, :] * F[:, None, :]                     # (..., 4, 3, 3) = Rg @ diag(f)
+    rot = geodesic(R[..., None, :, :], Rf)                       # (..., 4)
+    P = apply_pose(R, t, X)[..., None, :, :]                     # (..., 1, N, 3)
+    G = apply_pose(Rf, tg[..., None, :], X[..., None, :, :])     # (..., 4, N, 3)
+    mse = (P - G).pow(2).sum(-1).mean(-1)                        # (..., 4)
+    with torch.no_grad():
+        cost = (w.rot * rot + w.point_mse * mse).masked_fill(~allowed, float("inf"))
+        k = cost.argmin(-1, keepdim=True)
+    return rot.gather(-1, k)[..., 0], mse.gather(-1, k)[..., 0]
+
+
 def match_components(cost: np.ndarray, mask: np.ndarray, equiv: np.ndarray) -> np.ndarray:
     """Best assignment per sample: perm (B, C) such that prediction c is compared with target perm[c].
 
@@ -85,11 +111,12 @@ def _pair_indices(mask: torch.Tensor, equiv: torch.Tensor) -> torch.Tensor:
 
 
 def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.Tensor, mask: torch.Tensor,
-              equiv: torch.Tensor, weights: LossWeights | None = None, permute: bool = True
-              ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+              equiv: torch.Tensor, weights: LossWeights | None = None, permute: bool = True,
+              sym: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
     """Total loss (scalar), its terms (floats, unweighted, mean over valid components) and the assignment (B, C).
 
-    pred: {"R": (B,C,3,3), "t": (B,C,3)}; T_gt (B,C,4,4) targets T_cam_canon; points (B,C,N,3) canonical clouds.
+    pred: {"R": (B,C,3,3), "t": (B,C,3)}; T_gt (B,C,4,4) targets T_cam_canon; points (B,C,N,3) canonical clouds;
+    sym (B,C,4) bool: the PCA sign flips under which each cloud is symmetric (`data.symmetry_flips`), or None.
     """
     w = weights or LossWeights()
     mask = mask.bool()
@@ -107,13 +134,14 @@ def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.T
                 # cost of every (prediction i, target j) pair that may be swapped, with all per-component terms
                 b, i, j = pairs.unbind(1)
                 Gij = apply_pose(Rg[b, j], tg[b, j], points[b, i])
-                cost_pairs = (w.rot * geodesic(R[b, i], Rg[b, j])
-                              + w.trans * (t[b, i] - tg[b, j]).pow(2).sum(-1)
-                              + w.chamfer * chamfer(P[b, i, :k], Gij[:, :k])
-                              + w.point_mse * (P[b, i] - Gij).pow(2).sum(-1).mean(-1))
+                rot_p, mse_p = flip_terms(R[b, i], t[b, i], Rg[b, j], tg[b, j], points[b, i],
+                                          None if sym is None else sym[b, i], w)
+                cost_pairs = (w.rot * rot_p + w.trans * (t[b, i] - tg[b, j]).pow(2).sum(-1)
+                              + w.chamfer * chamfer(P[b, i, :k], Gij[:, :k]) + w.point_mse * mse_p)
                 G = apply_pose(Rg, tg, points)
-                diag = (w.rot * geodesic(R, Rg) + w.trans * (t - tg).pow(2).sum(-1)
-                        + w.chamfer * chamfer(P[:, :, :k], G[:, :, :k]) + w.point_mse * (P - G).pow(2).sum(-1).mean(-1))
+                rot_d, mse_d = flip_terms(R, t, Rg, tg, points, sym, w)
+                diag = (w.rot * rot_d + w.trans * (t - tg).pow(2).sum(-1)
+                        + w.chamfer * chamfer(P[:, :, :k], G[:, :, :k]) + w.point_mse * mse_d)
                 cost = torch.full((B, C, C), _BIG, dtype=P.dtype, device=P.device)
                 idx = torch.arange(C, device=P.device)
                 cost[:, idx, idx] = diag
@@ -126,10 +154,11 @@ def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.T
 
     m = mask.to(P.dtype)
     n = m.sum().clamp(min=1.0)
-    l_rot = (geodesic(R, Rg_m) * m).sum() / n
+    rot_c, mse_c = flip_terms(R, t, Rg_m, tg_m, points, sym, w)
+    l_rot = (rot_c * m).sum() / n
     l_trans = ((t - tg_m).pow(2).sum(-1) * m).sum() / n
     l_cd = (chamfer(P[:, :, :k], G[:, :, :k]) * m).sum() / n
-    l_mse = ((P - G).pow(2).sum(-1).mean(-1) * m).sum() / n
+    l_mse = (mse_c * m).sum() / n
 
     pairs = _pair_indices(mask, equiv)
     if len(pairs):

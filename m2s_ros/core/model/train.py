@@ -38,7 +38,7 @@ DEFAULTS: dict[str, Any] = {
     "data": {"root": "data/pose_v1", "split": "train", "synthetic": 0, "val_items_fraction": 0.05,
              "max_samples": None, "max_val_samples": 256},
     "model": {},
-    "loss": {"permute": True},
+    "loss": {"permute": True, "symmetry": True},
     "train": {"batch_size": 16, "lr": 5.0e-4, "min_lr_fraction": 0.02, "weight_decay": 1.0e-4,
               "warmup_steps": 200, "max_steps": None, "time_budget_min": None,
               "grad_clip": 1.0, "log_every": 20, "val_every": 500, "checkpoint_every": 250, "threads": 1},
@@ -100,12 +100,14 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _loss_weights(cfg: dict[str, Any]) -> tuple[LossWeights, bool]:
+def _loss_weights(cfg: dict[str, Any]) -> tuple[LossWeights, bool, bool]:
+    """(weights, minimise over permutations, symmetry-aware rotation/point terms) from the loss section."""
     lc = dict(cfg["loss"])
     permute = bool(lc.pop("permute", True))
+    symmetry = bool(lc.pop("symmetry", True))
     if cfg["model"].get("variant") == "no_permutation":
         permute = False
-    return LossWeights(**lc), permute
+    return LossWeights(**lc), permute, symmetry
 
 
 class Trainer:
@@ -115,7 +117,7 @@ class Trainer:
         self.cfg, self.train, self.val, self.out_dir = cfg, train, val, out_dir
         tc = cfg["train"]
         self.model: PoseNet = build_model(ModelConfig.from_dict(cfg["model"]))
-        self.weights, self.permute = _loss_weights(cfg)
+        self.weights, self.permute, self.symmetry = _loss_weights(cfg)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
         self.step = 0
         self.samples_seen = 0
@@ -168,7 +170,8 @@ class Trainer:
         image = batch["image"] if self.model.uses_image else None
         pred = self.model(image, batch["points"], batch["mask"], batch["equiv"])
         loss, terms, _ = pose_loss(pred, batch["T_cam_canon"], batch["points"], batch["mask"], batch["equiv"],
-                                   self.weights, permute=self.permute)
+                                   self.weights, permute=self.permute,
+                                   sym=batch["sym"] if self.symmetry else None)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         clip = self.cfg["train"]["grad_clip"]

@@ -21,7 +21,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_to_json, transform_points
-from m2s_ros.core.perception.models import CUBE_ROTATIONS, BodyModel, build_models
+from m2s_ros.core.perception.models import CUBE_ROTATIONS, SAMPLE_SPACING_M, BodyModel, build_models
 from m2s_ros.core.perception.segment import (
     Candidate,
     SceneCloud,
@@ -339,7 +339,7 @@ class Identifier:
             idx = np.flatnonzero(active[ci])
             pts = c.points[idx]
             q = transform_points(invert(h.T_world_canon), pts)
-            dist, _ = self.classes[k].tree.query(q, k=1)
+            dist = _surface_distance(self.classes[k], q)
             explained = idx[dist < p.inlier_m]
             consumed = idx[dist < p.remove_m]
             dets.append(Detection(k, ci, h, c.pix[explained]))
@@ -461,17 +461,21 @@ class Identifier:
         """Render-and-compare score; `point_area` is the surface one scene point stands for (None: a pixel's)."""
         p = self.params
         q = transform_points(invert(T_world_canon), pts)
-        dist, _ = cm.tree.query(q, k=1, distance_upper_bound=0.05)
-        inl = dist < (inlier_m or p.inlier_m)
+        tau = inlier_m or p.inlier_m
+        dist = _surface_distance(cm, q)
+        inl = dist < tau
         n_inl = int(inl.sum())
         near = int((dist < 0.03).sum())
-        rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if n_inl else np.inf
+        rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if n_inl else 0.0
+        # soft inlier count: a model that is a few mm off everywhere (a thinner stick in a thicker one's cloud)
+        # explains the points less well than the right one, though both are "within tolerance"
+        soft = float(np.sum(np.clip(1.0 - (dist / tau) ** 2, 0.0, None)))
         vis, viol, occ, tot, zmed = _render_compare(obs, transform_points(T_world_canon, model_points), scale,
                                                     p.depth_tol_m)
         # a free-space violation costs twice the scene points its pixel's surface would hold
         pixel_area = (zmed * scale / obs.K[0, 0]) ** 2
         per_point = point_area if point_area is not None else (zmed / obs.K[0, 0]) ** 2
-        score = n_inl - 2.0 * viol * pixel_area / max(per_point, 1e-12)
+        score = soft - 2.0 * viol * pixel_area / max(per_point, 1e-12)
         return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near, len(pts))
 
     # -- instances and labels -------------------------------------------------------------------------------
@@ -514,16 +518,32 @@ class Identifier:
             u.label = len(dets) + j + 1
 
 
+def _surface_distance(cm: ClassModel, q: np.ndarray) -> np.ndarray:
+    """Distance of canonical-frame points to the model surface: to the nearest sample's tangent plane when close
+    (removes the sampling spacing from the distance), else to the sample itself."""
+    d, i = cm.tree.query(q, k=1, distance_upper_bound=0.05)
+    near = np.isfinite(d) & (d < 3 * SAMPLE_SPACING_M)
+    out = d.copy()
+    ii = i[near]
+    plane = np.abs(np.einsum("ij,ij->i", q[near] - cm.rep.canon_points[ii], cm.rep.canon_normals[ii]))
+    out[near] = np.minimum(plane, d[near])
+    return out
+
+
 def _horizontal_frame(points: np.ndarray) -> np.ndarray:
-    """Frame at the centroid with z up and x along the cloud's main horizontal direction."""
+    """Frame with z up and x along the longer side of the cloud's minimum-area bounding rectangle in xy.
+
+    Unlike principal axes, the rectangle follows the edges of a near-square board too.
+    """
+    import cv2
+
     c = points.mean(axis=0)
-    xy = points[:, :2] - c[:2]
-    w, V = np.linalg.eigh(xy.T @ xy / max(len(xy), 1))
-    a = V[:, np.argmax(w)]
+    (cx, cy), (w, h), ang = cv2.minAreaRect(points[:, :2].astype(np.float32))
+    a = np.radians(ang) + (0.0 if w >= h else np.pi / 2)
     T = np.eye(4)
-    T[:3, 0] = [a[0], a[1], 0.0]
-    T[:3, 1] = [-a[1], a[0], 0.0]
-    T[:3, 3] = c
+    T[:3, 0] = [np.cos(a), np.sin(a), 0.0]
+    T[:3, 1] = [-np.sin(a), np.cos(a), 0.0]
+    T[:3, 3] = [cx, cy, c[2]]
     return T
 
 

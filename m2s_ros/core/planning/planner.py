@@ -255,7 +255,9 @@ class MotionPlanner:
                 cand = enforce_limits(time_optimal(path, self.limits, dt=self.dt, scale=self.speed,
                                                    densify_step=0.02 if straight else 0.05), self.limits)
                 fine = cand.q[:0]
-                if len(_corners(path)) > 2:  # a spline through corners leaves the checked segments: re-check it
+                # A spline through corners leaves the checked segments: re-check it. Straight tool motions are
+                # dense (cartesian_step apart), so their spline stays within a fraction of a millimetre.
+                if not straight and len(_corners(path)) > 2:
                     from m2s_ros.core.planning.rrt import densify
 
                     fine = densify(cand.q, self.settings.verify_resolution)

@@ -109,7 +109,8 @@ def random_layout(
     max_tries: int = 400,
 ) -> dict[str, np.ndarray]:
     """T_world_mesh per part: stable resting poses on the table top (z = 0), footprints `gap` apart, each part's
-    centre reachable by both arms (else, when the shared band is full, by one). Deterministic for a seed. Raises ValueError when the parts do not fit."""
+    centre reachable by both arms (else, when the shared band is full, by one). Deterministic for a seed.
+    Raises ValueError when the parts do not fit."""
     rng = np.random.default_rng(seed)
     ms = {pid: _as_mesh(m) for pid, m in meshes.items()}
     lo, hi, reach, min_dist = reachable_region(cell)

@@ -1,0 +1,244 @@
+"""`motion_planner`: grasps, collision-free paths (OMPL RRT-Connect) and time-parameterised trajectories for either arm.
+
+Services (JSON, msg_schemas/plan_*.json): /motion_planner/set_scene, plan_pick, plan_place, plan_move. Replies carry
+JointTrajectory JSON (msg_schemas/joint_trajectory.json) per segment; failures are error replies whose code says what
+failed (no_grasp, no_ik, start_in_collision, goal_in_collision, timeout, ...).
+Subscriptions: /left_arm/joint_states, /right_arm/joint_states (the default start and the other arm's state),
+/scene/parts (poses of known parts). Publishes the planned tool path as a MarkerArray on /motion_planner/path_markers.
+
+A successful plan is registered as that arm's motion until it should have ended (+ motion_expiry_s): the other arm's
+plans treat every configuration along it as an obstacle, so two independent motions may run at once.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Point
+from sensor_msgs.msg import JointState
+from visualization_msgs.msg import Marker, MarkerArray
+
+from m2s_ros.core.geometry import pose_from_json, pose_to_json, transform_points
+from m2s_ros.core.planning.collision import mesh_pieces
+from m2s_ros.core.planning.planner import Holding, MotionPlanner, PlanningScene, ScenePart
+from m2s_ros.core.planning.trajectory import Trajectory
+from m2s_ros.core.schemas import known_schemas
+from m2s_ros.ros.framework import QOS_DEFAULT, QOS_SENSOR, JsonServiceError, M2SNode, run_node
+
+
+def _grip(close: bool) -> dict[str, Any]:
+    return {"name": "close_gripper" if close else "open_gripper", "gripper": "close" if close else "open"}
+
+
+class MotionPlannerNode(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("motion_planner")
+        self.planner = MotionPlanner(self.cell, self.params.get("planning", {}))
+        self.expiry = float(self.param("motion_expiry_s", 1.0))
+        self.frame = str(self.param("marker_frame", "world"))
+        self.lock = threading.Lock()  # one plan at a time: the kinematic models hold shared scratch data
+        self.parts: dict[str, ScenePart] = {}
+        self.joints: dict[str, np.ndarray] = {a: c.home.copy() for a, c in self.cell.arms.items()}
+        self.holding: dict[str, Holding] = {}
+        self.grasped: dict[tuple[str, str], Holding] = {}  # (arm, part) -> grasp of the last pick plan
+        self.motions: dict[str, tuple[np.ndarray, float]] = {}  # arm -> (path, monotonic end)
+        for arm, cfg in self.cell.arms.items():
+            self.create_subscription(JointState, f"/{arm}/joint_states",
+                                     lambda msg, a=arm, names=cfg.joint_names: self._on_joints(a, names, msg),
+                                     QOS_SENSOR, callback_group=self.cb_group)
+        if "scene_parts" in known_schemas():
+            self.json_subscription("/scene/parts", "scene_parts", self._on_scene_parts)
+        self.markers = self.create_publisher(MarkerArray, "/motion_planner/path_markers", QOS_DEFAULT)
+        self.json_service("/motion_planner/set_scene", "plan_scene_request", self._srv_set_scene)
+        self.json_service("/motion_planner/plan_pick", "plan_pick_request", self._srv_pick, response_schema="plan_result")
+        self.json_service("/motion_planner/plan_place", "plan_place_request", self._srv_place,
+                          response_schema="plan_result")
+        self.json_service("/motion_planner/plan_move", "plan_move_request", self._srv_move, response_schema="plan_result")
+
+    # -- state ----------------------------------------------------------------------------------------------------
+    def _on_joints(self, arm: str, names: list[str], msg: JointState) -> None:
+        try:
+            idx = [list(msg.name).index(n) for n in names]
+        except ValueError:
+            return
+        self.joints[arm] = np.array([msg.position[i] for i in idx], float)
+
+    def _on_scene_parts(self, payload: dict[str, Any]) -> None:
+        with self.lock:
+            for p in payload.get("parts", []):
+                sp = self.parts.get(p["id"])
+                if sp is not None and not any(h.part == p["id"] for h in self.holding.values()):
+                    sp.T_world_mesh = pose_from_json(p["pose"])
+
+    def _srv_set_scene(self, req: dict[str, Any]) -> dict[str, Any]:
+        parts = {} if not req.get("merge") else dict(self.parts)
+        for p in req.get("parts", req.get("bodies", [])):
+            meshes = []
+            for m in p.get("meshes", []):
+                if "vertices" in m:
+                    verts = [np.asarray(m["vertices"], float)]
+                else:
+                    path = Path(m["path"])
+                    if not path.exists():
+                        raise JsonServiceError("bad_mesh", f"{p['id']}: mesh {path} not found")
+                    verts = list(mesh_pieces(str(path)))
+                T = pose_from_json(m["pose"]) if m.get("pose") else np.eye(4)
+                meshes += [transform_points(T, v) for v in verts]
+            points = np.asarray(p["points"], float) if p.get("points") else None
+            if not meshes and points is None:
+                raise JsonServiceError("bad_request", f"part {p['id']} has neither meshes nor points")
+            parts[p["id"]] = ScenePart(p["id"], pose_from_json(p["pose"]), meshes, points, list(p.get("fastened_to", [])))
+        held = req.get("held", {})
+        holding: dict[str, Holding] = {}
+        entries = held.items() if isinstance(held, dict) else [(h["arm"], h) for h in held]
+        for arm, h in entries:
+            if isinstance(h, str):  # {arm: part}: the grasp of this arm's last pick of it
+                g = self.grasped.get((arm, h))
+                if g is None:
+                    raise JsonServiceError("unknown_grasp", f"{arm} holds {h} but no pick of it was planned")
+                holding[arm] = g
+            else:
+                holding[arm] = Holding(h["part"], pose_from_json(h["T_tool_mesh"]), float(h.get("width", 0.04)))
+        with self.lock:
+            self.parts = parts
+            self.holding = holding
+        return {"parts": sorted(parts), "held": {a: h.part for a, h in holding.items()}}
+
+    def _scene(self, arm: str, other_mode: str) -> PlanningScene:
+        now = time.monotonic()
+        motions = {}
+        if other_mode != "state":
+            motions = {a: path for a, (path, end) in self.motions.items() if a != arm and now < end}
+        return PlanningScene(dict(self.parts), {a: q.copy() for a, q in self.joints.items()}, motions, dict(self.holding))
+
+    def _q_start(self, arm: str, req: dict[str, Any]) -> np.ndarray:
+        return np.asarray(req["q_start"], float) if req.get("q_start") else self.joints[arm].copy()
+
+    def _register(self, arm: str, req: dict[str, Any], trajs: list[Trajectory]) -> None:
+        if req.get("register", True):
+            path = np.vstack([t.q for t in trajs])
+            self.motions[arm] = (path, time.monotonic() + sum(t.duration for t in trajs) + self.expiry)
+        self._publish_markers(arm, trajs)
+
+    # -- services -------------------------------------------------------------------------------------------------
+    def _check_arm(self, arm: str) -> None:
+        if arm not in self.cell.arms:
+            raise JsonServiceError("unknown_arm", f"unknown arm {arm!r}")
+
+    def _srv_pick(self, req: dict[str, Any]) -> dict[str, Any]:
+        arm = req["arm"]
+        part = req.get("part") or req.get("part_id")
+        self._check_arm(arm)
+        if not part:
+            raise JsonServiceError("bad_request", "name the part (part or part_id)")
+        with self.lock:
+            plan = self.planner.plan_pick(arm, part, self._scene(arm, req.get("other_arm", "motion")),
+                                          self._q_start(arm, req))
+            if not plan.ok:
+                raise JsonServiceError(plan.reason, plan.message)
+            self.grasped[(arm, part)] = Holding(part, plan.T_tool_mesh, plan.width)
+            self._register(arm, req, [plan.approach, plan.grasp, plan.lift])
+        names = self.cell.arms[arm].joint_names
+        approach = Trajectory.concatenate([plan.approach, plan.grasp])
+        obj = {"part": part, "T_tool_mesh": pose_to_json(plan.T_tool_mesh), "width": plan.width}
+        return {
+            "schema": "plan_result", "arm": arm, "kind": "pick",
+            "segments": [_grip(False), self._seg("approach", plan.approach, names), self._seg("grasp", plan.grasp, names),
+                         _grip(True), self._seg("lift", plan.lift, names)],
+            "approach": approach.to_json(names), "lift": plan.lift.to_json(names),
+            "trajectory": Trajectory.concatenate([plan.approach, plan.grasp, plan.lift]).to_json(names),
+            "object_in_tool": obj,
+            "grasp": {**obj, "pose": pose_to_json(plan.grasp_pose), "gripper_drive": plan.gripper_closed, "kind": plan.kind},
+            "stats": _clean(plan.stats),
+        }
+
+    def _srv_place(self, req: dict[str, Any]) -> dict[str, Any]:
+        arm = req["arm"]
+        self._check_arm(arm)
+        part = req.get("part") or req.get("part_id")
+        obj = req.get("object_in_tool") or {}
+        with self.lock:
+            held = None
+            if req.get("T_tool_mesh") or obj.get("T_tool_mesh"):
+                part = part or obj.get("part")
+                held = Holding(part, pose_from_json(req.get("T_tool_mesh") or obj["T_tool_mesh"]),
+                               float(req.get("width", obj.get("width", 0.04))))
+            elif arm in self.holding and (part is None or self.holding[arm].part == part):
+                held = self.holding[arm]
+            elif part and (arm, part) in self.grasped:
+                held = self.grasped[(arm, part)]
+            if held is None or held.part not in self.parts:
+                raise JsonServiceError("not_holding", f"{arm} holds no known part{f' {part}' if part else ''}")
+            plan = self.planner.plan_place(arm, held, pose_from_json(req["target_pose"]),
+                                           self._scene(arm, req.get("other_arm", "motion")), self._q_start(arm, req),
+                                           mating=req.get("mating", []), insertion_dir=req.get("insertion_dir", (0, 0, -1)))
+            if not plan.ok:
+                raise JsonServiceError(plan.reason, plan.message)
+            self._register(arm, req, [plan.carry, plan.insert, plan.retreat])
+        names = self.cell.arms[arm].joint_names
+        return {
+            "schema": "plan_result", "arm": arm, "kind": "place",
+            "segments": [self._seg("carry", plan.carry, names), self._seg("insert", plan.insert, names), _grip(False),
+                         self._seg("retreat", plan.retreat, names)],
+            "carry": plan.carry.to_json(names), "insert": plan.insert.to_json(names),
+            "retreat": plan.retreat.to_json(names),
+            "trajectory": Trajectory.concatenate([plan.carry, plan.insert]).to_json(names),
+            "stats": _clean(plan.stats),
+        }
+
+    def _srv_move(self, req: dict[str, Any]) -> dict[str, Any]:
+        arm = req["arm"]
+        self._check_arm(arm)
+        with self.lock:
+            res = self.planner.plan_move(
+                arm, self._scene(arm, req.get("other_arm", "motion")), self._q_start(arm, req),
+                goal_joints=req.get("goal_joints"),
+                goal_pose=pose_from_json(req["goal_pose"]) if req.get("goal_pose") else None)
+            if not res.ok:
+                raise JsonServiceError(res.reason, res.message)
+            self._register(arm, req, [res.trajectory])
+        names = self.cell.arms[arm].joint_names
+        return {"schema": "plan_result", "arm": arm, "kind": "move",
+                "segments": [self._seg("move", res.trajectory, names)],
+                "trajectory": res.trajectory.to_json(names), "stats": _clean(res.stats)}
+
+    @staticmethod
+    def _seg(name: str, traj: Trajectory, names: list[str]) -> dict[str, Any]:
+        return {"name": name, "trajectory": traj.to_json(names), "duration": traj.duration, "bound": traj.bound}
+
+    # -- debugging view -------------------------------------------------------------------------------------------
+    def _publish_markers(self, arm: str, trajs: list[Trajectory]) -> None:
+        kin = self.planner.kin[arm]
+        m = Marker()
+        m.header.frame_id = self.frame
+        m.header.stamp = self.get_clock().now().to_msg()
+        m.ns = f"{arm}_tool_path"
+        m.id = 0
+        m.type = Marker.LINE_STRIP
+        m.action = Marker.ADD
+        m.scale.x = 0.005
+        m.color.a = 1.0
+        m.color.g = 0.8 if arm.startswith("left") else 0.2
+        m.color.b = 0.2 if arm.startswith("left") else 0.8
+        m.pose.orientation.w = 1.0
+        for t in trajs:
+            for q in t.q[:: max(1, len(t.q) // 50)]:
+                p = kin.fk(q)[:3, 3]
+                m.points.append(Point(x=float(p[0]), y=float(p[1]), z=float(p[2])))
+        self.markers.publish(MarkerArray(markers=[m]))
+
+
+def _clean(stats: dict[str, Any]) -> dict[str, Any]:
+    return {k: float(v) if isinstance(v, (np.floating, float, int, np.integer)) else v for k, v in stats.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(MotionPlannerNode, args=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

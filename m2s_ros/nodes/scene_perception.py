@@ -1,0 +1,212 @@
+"""Node `scene_perception`: RGB-D -> part identities and 6D poses in `world`, and the Set-of-Marks scene image.
+
+Subscribes `/camera/color/image_raw` (rgb8/bgr8), `/camera/depth/image_raw` (32FC1 metres, or 16UC1 mm),
+`/camera/color/camera_info` (K; the config's intrinsics until one arrives). The camera pose in `world` comes from
+config/cell.yaml (`cell.camera`, T_world_optical).
+
+Services:
+- `/perception/detect` (JSON, msg_schemas/detect_request.json): {bodies: [{id, name?, meshes: [{path, pose?}]}]}
+  -> scene_parts (msg_schemas/scene_parts.json): parts found (id, label, name, mesh, pose = T_world_body,
+  fitness, visible_fraction), unknown objects, missing bodies. Uses a frame received after the request.
+- `/perception/capture` (Trigger): the same with the last requested bodies; the message is the JSON reply.
+Publishes `/scene/parts` (JSON, transient-local), `/scene/part_poses` (PoseArray, `world`, in the order of
+`parts`), `/scene/labeled_image` (Image rgb8, transient-local).
+
+Parameters (config `scene_perception:` section, all optional): `frame_timeout_s` (3.0), `oracle` (false: ORACLE
+mode for evaluation only, candidates from the simulator's `/sim/camera/segmentation`; replies say so).
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray
+from sensor_msgs.msg import CameraInfo, Image
+from std_srvs.srv import Trigger
+
+from m2s_ros.core.geometry import pose_to_pq
+from m2s_ros.core.perception import imaging
+from m2s_ros.core.perception.identify import Identifier, SceneResult
+from m2s_ros.core.perception.som import labeled_image
+from m2s_ros.ros.framework import QOS_LATCHED, QOS_SENSOR, JsonServiceError, M2SNode, dumps, run_node
+
+
+class _Frame:
+    def __init__(self) -> None:
+        self.rgb: np.ndarray | None = None
+        self.depth: np.ndarray | None = None
+        self.seg: np.ndarray | None = None
+        self.K: np.ndarray | None = None
+        self.depth_time = 0.0  # monotonic receive time
+
+
+class ScenePerceptionNode(M2SNode):
+    def __init__(self) -> None:
+        super().__init__("scene_perception")
+        self.frame_timeout = float(self.param("frame_timeout_s", 3.0))
+        self.oracle = bool(self.param("oracle", False))
+        self.T_world_optical = self.cell.camera.pose_world()
+        self.identifier = Identifier()
+        self.bodies: list[dict[str, Any]] | None = None
+        self.prior: dict[str, np.ndarray] = {}
+        self.frame = _Frame()
+        self._frame_lock = threading.Lock()
+        self._new_frame = threading.Condition(self._frame_lock)
+        self._detect_lock = threading.Lock()  # one capture at a time (2 cores)
+        self.create_subscription(Image, "/camera/color/image_raw", self._on_color, QOS_SENSOR,
+                                 callback_group=self.cb_group)
+        self.create_subscription(Image, "/camera/depth/image_raw", self._on_depth, QOS_SENSOR,
+                                 callback_group=self.cb_group)
+        self.create_subscription(CameraInfo, "/camera/color/camera_info", self._on_info, QOS_SENSOR,
+                                 callback_group=self.cb_group)
+        if self.oracle:
+            self.get_logger().warning("ORACLE mode: candidates from /sim/camera/segmentation (evaluation only)")
+            self.create_subscription(Image, "/sim/camera/segmentation", self._on_seg, QOS_SENSOR,
+                                     callback_group=self.cb_group)
+        self.pub_parts = self.json_publisher("/scene/parts", "scene_parts", latched=True)
+        self.pub_poses = self.create_publisher(PoseArray, "/scene/part_poses", QOS_LATCHED)
+        self.pub_image = self.create_publisher(Image, "/scene/labeled_image", QOS_LATCHED)
+        self.json_service("/perception/detect", "detect_request", self.on_detect, response_schema="scene_parts")
+        self.create_service(Trigger, "/perception/capture", self.on_capture, callback_group=self.cb_group)
+
+    # -- camera ---------------------------------------------------------------------------------------------
+    def _decode(self, msg: Image) -> np.ndarray | None:
+        try:
+            return imaging.decode(msg.encoding, msg.height, msg.width, msg.step, msg.data, bool(msg.is_bigendian))
+        except imaging.ImageFormatError as e:
+            self.get_logger().warning(f"dropped image: {e}", throttle_duration_sec=5.0)
+            return None
+
+    def _on_color(self, msg: Image) -> None:
+        arr = self._decode(msg)
+        if arr is None:
+            return
+        try:
+            rgb = imaging.to_rgb(msg.encoding, arr)
+        except imaging.ImageFormatError as e:
+            self.get_logger().warning(str(e), throttle_duration_sec=5.0)
+            return
+        with self._frame_lock:
+            self.frame.rgb = rgb
+
+    def _on_depth(self, msg: Image) -> None:
+        arr = self._decode(msg)
+        if arr is None:
+            return
+        try:
+            depth = imaging.to_metres(msg.encoding, arr)
+        except imaging.ImageFormatError as e:
+            self.get_logger().warning(str(e), throttle_duration_sec=5.0)
+            return
+        with self._new_frame:
+            self.frame.depth = depth
+            self.frame.depth_time = time.monotonic()
+            self._new_frame.notify_all()
+
+    def _on_seg(self, msg: Image) -> None:
+        arr = self._decode(msg)
+        if arr is not None:
+            with self._frame_lock:
+                self.frame.seg = arr.astype(np.int32)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        K = np.asarray(msg.k, float).reshape(3, 3)
+        if K[0, 0] > 0 and K[1, 1] > 0:
+            with self._frame_lock:
+                self.frame.K = K
+
+    def _fresh_frame(self, after: float) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray | None]:
+        """(depth, rgb, K, segmentation) from a depth image received after `after` (monotonic)."""
+        deadline = after + self.frame_timeout
+        with self._new_frame:
+            while self.frame.depth is None or self.frame.depth_time < after:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    what = "no depth image yet" if self.frame.depth is None else "no new depth image"
+                    raise JsonServiceError("no_camera", f"{what} on /camera/depth/image_raw within "
+                                                        f"{self.frame_timeout:.1f} s")
+                self._new_frame.wait(timeout=left)
+            f = self.frame
+            K = f.K if f.K is not None else self.cell.camera.K
+            return f.depth.copy(), None if f.rgb is None else f.rgb.copy(), K.copy(), \
+                None if f.seg is None else f.seg.copy()
+
+    # -- services -------------------------------------------------------------------------------------------
+    def on_detect(self, req: dict[str, Any]) -> dict[str, Any]:
+        self.bodies = req["bodies"]
+        return self._capture(time.monotonic(), publish=bool(req.get("publish", True)))
+
+    def on_capture(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
+        if self.bodies is None:
+            res.success, res.message = False, "no bodies known yet: call /perception/detect first"
+            return res
+        try:
+            reply = self._capture(time.monotonic(), publish=True)
+            res.success, res.message = True, dumps(reply)
+        except JsonServiceError as e:
+            res.success, res.message = False, dumps(e.to_json())
+        except Exception as e:  # noqa: BLE001 - answer, log, keep running
+            self.get_logger().error(f"capture failed: {type(e).__name__}: {e}")
+            res.success, res.message = False, dumps({"ok": False, "error": {"code": "internal", "message": str(e)}})
+        return res
+
+    def _capture(self, after: float, publish: bool) -> dict[str, Any]:
+        with self._detect_lock:
+            assert self.bodies is not None
+            self.identifier.set_bodies(self.bodies)
+            depth, rgb, K, seg = self._fresh_frame(after)
+            if self.oracle and seg is None:
+                raise JsonServiceError("no_segmentation", "ORACLE mode but no /sim/camera/segmentation received")
+            result = self.identifier.detect(depth, K, self.T_world_optical, prior=self.prior,
+                                            segmentation=seg if self.oracle else None)
+            self.prior.update({d.body.id: d.T_world_body for d in result.detections if d.body is not None})
+            payload = {"schema": "scene_parts", "stamp": time.time(), **result.to_json()}
+            if publish:
+                self._publish(payload, result, rgb, depth)
+            self.get_logger().info(
+                f"capture: {len(result.detections)} parts, {len(result.unknown)} unknown, "
+                f"{len(result.missing)} missing, {result.seconds:.2f} s")
+            return payload
+
+    def _publish(self, payload: dict[str, Any], result: SceneResult, rgb: np.ndarray | None,
+                 depth: np.ndarray) -> None:
+        self.pub_parts.publish({k: v for k, v in payload.items() if k != "schema"})
+        stamp = self.get_clock().now().to_msg()
+        poses = PoseArray()
+        poses.header.stamp, poses.header.frame_id = stamp, "world"
+        for d in result.detections:
+            p, q = pose_to_pq(d.T_world_body)
+            pose = Pose()
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+            poses.poses.append(pose)
+        self.pub_poses.publish(poses)
+        if rgb is None or rgb.shape[:2] != depth.shape:
+            # no colour (or another size): mark a grey rendering of the depth image instead
+            g = np.clip(255 * (1.0 - (depth - 0.5) / 1.5), 0, 255).astype(np.uint8)
+            g[depth <= 0] = 0
+            rgb = np.repeat(g[:, :, None], 3, axis=2)
+        img = labeled_image(rgb, result.masks())
+        msg = Image()
+        msg.header.stamp, msg.header.frame_id = stamp, "camera_color_optical_frame"
+        msg.height, msg.width = img.shape[:2]
+        msg.encoding, msg.is_bigendian, msg.step = "rgb8", 0, img.shape[1] * 3
+        msg.data = img.tobytes()
+        self.pub_image.publish(msg)
+
+    def health(self) -> tuple[bool, str]:
+        with self._frame_lock:
+            seen = self.frame.depth is not None
+        return True, "ready" + ("" if seen else " (no depth image received yet)") + \
+            (" [ORACLE segmentation mode]" if self.oracle else "")
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(ScenePerceptionNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""The motion_planner node over ROS (its own domain): set_scene, plan_pick, plan_place, plan_move, error replies."""
+import numpy as np
+import pytest
+
+from m2s_ros.core.geometry import make_pose, pose_from_rpy, pose_to_json
+from m2s_ros.core.schemas import validate
+
+DOMAIN_ID = 34
+OFF = np.array([0.1, 0.2, 0.3])
+
+
+def box(ext):
+    e = np.asarray(ext) / 2
+    return (np.array([[sx * e[0], sy * e[1], sz * e[2]] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) + OFF).tolist()
+
+
+def at(xyz, yaw):
+    return pose_to_json(pose_from_rpy(xyz, [0, 0, yaw]) @ make_pose(-OFF))
+
+
+@pytest.mark.integration
+def test_motion_planner_node():
+    from visualization_msgs.msg import MarkerArray
+
+    from m2s_ros.ros.framework import JsonServiceError
+    from m2s_ros.ros.testing import running_cell
+
+    with running_cell(nodes=["motion_planner"], domain_id=DOMAIN_ID) as cell:
+        rep = cell.call_json("/motion_planner/set_scene", {
+            "schema": "plan_scene_request",
+            "parts": [{"id": "stick", "pose": at([-0.15, 0.15, 0.015], 0.5), "meshes": [{"vertices": box([0.4, 0.03, 0.03])}]},
+                      {"id": "board", "pose": at([0.2, -0.15, 0.1], 0.3), "meshes": [{"vertices": box([0.3, 0.02, 0.2])}]}]},
+            timeout=30.0)
+        assert rep["parts"] == ["board", "stick"]
+        pick = cell.call_json("/motion_planner/plan_pick", {"arm": "left_arm", "part_id": "stick"}, timeout=60.0)
+        validate(pick, "plan_result")
+        assert [s["name"] for s in pick["segments"]] == ["open_gripper", "approach", "grasp", "close_gripper", "lift"]
+        for key in ("approach", "lift"):
+            validate(pick[key], "joint_trajectory")
+        q_lift = pick["lift"]["points"][-1]["positions"]
+        place = cell.call_json("/motion_planner/plan_place", {
+            "arm": "left_arm", "part_id": "stick", "target_pose": at([-0.05, 0.28, 0.015], 1.4),
+            "object_in_tool": pick["object_in_tool"], "q_start": q_lift}, timeout=60.0)
+        validate(place, "plan_result")
+        assert [s["name"] for s in place["segments"]] == ["carry", "insert", "open_gripper", "retreat"]
+        # the right arm plans around the left arm's registered motion; an unreachable goal is an error reply
+        move = cell.call_json("/motion_planner/plan_move", {"arm": "right_arm",
+                                                            "goal_joints": [0.3, -0.5, -0.7, 0.0, 1.2, 0.0]}, timeout=60.0)
+        assert move["trajectory"]["joint_names"][0] == "right_joint1"
+        with pytest.raises(JsonServiceError) as e:
+            cell.call_json("/motion_planner/plan_move", {"arm": "right_arm", "goal_pose": pose_to_json(make_pose([2.0, 0, 0.3]))},
+                           timeout=60.0)
+        assert e.value.code == "no_ik"
+        bad = cell.call_json("/motion_planner/plan_pick", {"arm": "left_arm", "part": "nothing"}, timeout=30.0, check=False)
+        assert bad["ok"] is False and bad["error"]["code"] == "unknown_part"
+        import threading
+
+        got = []
+        waiter = threading.Thread(target=lambda: got.append(
+            cell.wait_for_message("/motion_planner/path_markers", MarkerArray, timeout=20.0)))
+        waiter.start()
+        import time
+
+        time.sleep(1.0)  # let the subscription match
+        cell.call_json("/motion_planner/plan_move", {"arm": "left_arm", "goal_joints": [0.0, -0.6, -0.6, 0.0, 1.2, 0.0],
+                                                     "q_start": place["retreat"]["points"][-1]["positions"]}, timeout=60.0)
+        waiter.join()
+        assert got and got[0] is not None and len(got[0].markers[0].points) > 2
