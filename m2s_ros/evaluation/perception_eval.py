@@ -48,7 +48,7 @@ def _layout(meshes: dict[str, Any], seed: int) -> dict[str, np.ndarray]:
 def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], groups: dict[str, int]
                  ) -> list[dict[str, Any]]:
     """Per ground-truth part: the matched detection's errors (equivalent parts interchangeable), or None."""
-    from m2s_ros.core.perception.models import pose_errors
+    from m2s_ros.core.perception.models import equivalent_pose, pose_errors
 
     by_id = {b.id: b for b in bodies}
     dets = [d for d in result.detections if d.body is not None]
@@ -60,7 +60,7 @@ def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], g
         for a, d in enumerate(ds):
             for c, pid in enumerate(gt_ids):
                 # the detected body's pose, read as the pose of an equivalent part: same shape, other mesh frame
-                T_est = _as_equivalent(d, by_id[pid])
+                T_est = equivalent_pose(d.T_world_body, d.body, by_id[pid])
                 err[a, c] = pose_errors(T_est, truth[pid], by_id[pid])
         matched: dict[str, tuple[float, float]] = {}
         if len(ds) and len(gt_ids):
@@ -74,20 +74,6 @@ def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], g
             rows.append({"id": pid, "identified": bool(ok), "trans_m": None if e is None else e[0],
                          "rot_rad": None if e is None else e[1]})
     return rows
-
-
-def _as_equivalent(det: Any, other: Any) -> np.ndarray:
-    """T_world_other implied by a detection of an equivalent body (their box frames coincide up to G)."""
-    from m2s_ros.core.geometry import invert
-
-    if det.body.id == other.id:
-        return det.T_world_body
-    G = np.eye(4)
-    G[:3, :3] = other.G_rep
-    Gd = np.eye(4)
-    Gd[:3, :3] = det.body.G_rep
-    T_world_repcanon = det.T_world_body @ det.body.T_body_canon @ Gd
-    return T_world_repcanon @ invert(G) @ invert(other.T_body_canon)
 
 
 def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, config: str | None = None

@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 class ExecutionResult:
     ok: bool
     final_error: float  # max |q - goal| over joints when done, rad
-    max_tracking_error: float  # max over the run of |q_measured - q_reference|, rad
+    max_tracking_error: float  # max over the run of |q_measured - q_reference(time measured)|, rad
     duration: float  # wall seconds from start to done
     stopped: bool = False
     message: str = ""
@@ -226,11 +226,17 @@ class ArmController:
         if job is None:
             return
         t = now - job.t0
-        q_ref, dq_ref = sample(job.traj, t, job.start_q)
+        # the setpoint is where the arm should be one cycle from now: aim the tracker at the reference there
+        q_ref, dq_ref = sample(job.traj, t + self.dt, job.start_q)
         q_set, dq_set, reached = self.tracker.update(q_ref, dq_ref)
         self.backend.send_joint_setpoint(q_set, dq_set)
-        if reading is not None:
-            job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_ref))))
+        # tracking error: the measured position against the reference at the time it was measured
+        q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
+        job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_then))))
+        import os
+        if os.environ.get("M2S_TRACE"):
+            with open(os.environ["M2S_TRACE"], "a") as fh:
+                fh.write(" ".join(f"{v:.5f}" for v in [now, t, reading.stamp, *q_then, *q_set, *reading.positions]) + "\n")
         if t >= job.traj.duration and reached:
             err = float(np.max(np.abs(reading.positions - job.traj.goal))) if reading is not None else np.inf
             if err <= self.goal_tolerance:

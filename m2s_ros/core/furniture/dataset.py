@@ -19,10 +19,9 @@ from typing import Any, Iterator, Sequence
 
 import networkx as nx
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
-from ..geometry import canonicalize, invert
+from ..geometry import canonicalize
 from .generator import FAMILIES, generate_item
 from .item import Item
 from .render import fit_camera, render_meshes, sample_view, surface_centroid
@@ -449,7 +448,7 @@ class PoseStepDataset(_TorchDataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         s = self.sample_numpy(int(i))
         for k in ("image", "points", "T_cam_canon", "T_mesh_canon", "equiv"):
-            s[k] = torch.from_numpy(np.ascontiguousarray(s[k]))
+            s[k] = torch.from_numpy(np.array(s[k], copy=True))  # a copy: in-place augmentation stays local
         return s
 
 

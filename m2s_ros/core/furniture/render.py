@@ -9,7 +9,7 @@ centroid; pixel = (x * scale + S/2, y * scale + S/2).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 

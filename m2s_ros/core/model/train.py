@@ -251,12 +251,13 @@ class Trainer:
         return self.meta()
 
 
-def _load_data(cfg: dict[str, Any]) -> tuple[list[StepSample], list[StepSample]]:
+def _load_data(cfg: dict[str, Any], progress: bool = True) -> tuple[list[StepSample], list[StepSample]]:
     dc, mc = cfg["data"], ModelConfig.from_dict(cfg["model"])
     if dc.get("synthetic"):
         samples = synthetic_samples(int(dc["synthetic"]), cfg["seed"], mc.image_size, mc.n_points)
     else:
-        samples = load_split(dc["root"], dc["split"], mc.image_size, mc.n_points, cfg["seed"], dc["max_samples"])
+        samples = load_split(dc["root"], dc["split"], mc.image_size, mc.n_points, cfg["seed"], dc["max_samples"],
+                             progress=progress)
     if not samples:
         raise ValueError(f"no training samples in {dc['root']} ({dc['split']})")
     return split_val(samples, dc["val_items_fraction"], cfg["seed"])
@@ -273,7 +274,7 @@ def train_from_config(cfg: dict[str, Any], resume: bool = False, progress: bool 
     out_dir = Path(cfg["out"]["dir"])
     out_dir.mkdir(parents=True, exist_ok=True)
     t_load = time.perf_counter()
-    train, val = _load_data(cfg)
+    train, val = _load_data(cfg, progress)
     log.info("data: %d train / %d val samples (%.0f s to load)", len(train), len(val), time.perf_counter() - t_load)
     trainer = Trainer(cfg, train, val, out_dir)
     if resume:

@@ -42,6 +42,7 @@ class IdentifyParams:
     remove_m: float = 0.012  # points this close to an accepted part are consumed by it
     depth_tol_m: float = 0.012  # render-and-compare tolerance
     image_scale: int = 2  # render-and-compare at 1/scale resolution
+    max_table_penetration_m: float = 0.015  # below the table top (z = 0) by more: impossible pose
     max_violation: float = 0.12  # reject a pose if this share of its projected pixels sees through it
     min_inliers: int = 80
     min_inlier_ratio: float = 0.25  # explained share of the candidate points near the model
@@ -445,7 +446,7 @@ class Identifier:
                 out = h
         if out is None:
             return None
-        if (out.violation_frac > p.max_violation or out.n_inliers < p.min_inliers
+        if (not np.isfinite(out.score) or out.violation_frac > p.max_violation or out.n_inliers < p.min_inliers
                 or out.n_inliers < p.min_inlier_ratio * max(out.near_points, 1)):
             return None
         return out
@@ -470,8 +471,11 @@ class Identifier:
         # soft inlier count: a model that is a few mm off everywhere (a thinner stick in a thicker one's cloud)
         # explains the points less well than the right one, though both are "within tolerance"
         soft = float(np.sum(np.clip(1.0 - (dist / tau) ** 2, 0.0, None)))
-        vis, viol, occ, tot, zmed = _render_compare(obs, transform_points(T_world_canon, model_points), scale,
-                                                    p.depth_tol_m)
+        model_world = transform_points(T_world_canon, model_points)
+        if np.mean(model_world[:, 2] < -p.max_table_penetration_m) > 0.01:
+            # a part cannot sink into the table (a block's top face fitted to a board would hide the rest below it)
+            return Hypothesis(T_world_canon, -np.inf, n_inl, inl, rmse, 0, 0, 0, near, len(pts))
+        vis, viol, occ, tot, zmed = _render_compare(obs, model_world, scale, p.depth_tol_m)
         # a free-space violation costs twice the scene points its pixel's surface would hold
         pixel_area = (zmed * scale / obs.K[0, 0]) ** 2
         per_point = point_area if point_area is not None else (zmed / obs.K[0, 0]) ** 2

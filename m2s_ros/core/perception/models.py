@@ -268,6 +268,20 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, body: BodyModel) -> tuple[f
     return dt, dr
 
 
+def equivalent_pose(T_world_body: np.ndarray, body: BodyModel, other: BodyModel) -> np.ndarray:
+    """T_world_other that puts an equivalent body `other` where `body` is (same shape, other mesh frame)."""
+    if body.id == other.id:
+        return T_world_body
+
+    def g4(R: np.ndarray) -> np.ndarray:
+        G = np.eye(4)
+        G[:3, :3] = R
+        return G
+
+    T_world_repcanon = T_world_body @ body.T_body_canon @ g4(body.G_rep)
+    return T_world_repcanon @ invert(g4(other.G_rep)) @ invert(other.T_body_canon)
+
+
 def build_models(specs: list[dict[str, Any]], base_dir: str | Path | None = None
                  ) -> tuple[list[BodyModel], list[int], list[dict[str, str]]]:
     """Models for every loadable body, the class representatives, and a report of bodies that failed to load."""

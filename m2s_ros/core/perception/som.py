@@ -21,12 +21,16 @@ def mark_anchor(mask: np.ndarray) -> tuple[int, int] | None:
     if len(xs) == 0:
         return None
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    crop = np.pad(mask[y0:y1, x0:x1].astype(np.uint8), 1)
-    # close small holes (depth dropouts) so the anchor is not pushed around by them
+    pad = 4
+    crop = np.pad(mask[y0:y1, x0:x1].astype(np.uint8), pad)
+    # close small holes (depth dropouts) so the anchor is not pushed around by them; keep the frame empty, since
+    # the distance transform measures to zero pixels only
     crop = cv2.morphologyEx(crop, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    crop[:pad], crop[-pad:], crop[:, :pad], crop[:, -pad:] = 0, 0, 0, 0
+    crop &= np.pad(cv2.dilate(mask[y0:y1, x0:x1].astype(np.uint8), np.ones((5, 5), np.uint8)), pad)
     dist = cv2.distanceTransform(crop, cv2.DIST_L2, 5)
     v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return int(u + x0 - 1), int(v + y0 - 1)
+    return int(u + x0 - pad), int(v + y0 - pad)
 
 
 def draw_mark(img: np.ndarray, text: str, uv: tuple[int, int], box_color: tuple[int, int, int] = (0, 0, 0),
