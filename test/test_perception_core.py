@@ -298,3 +298,22 @@ def test_set_of_marks_image() -> None:
     patch = out[v - 8:v + 9, u - 8:u + 9]
     assert (patch.sum(axis=2) == 0).sum() > 20 and (patch.min(axis=2) > 200).sum() > 5  # black box, white digit
     assert np.array_equal(rgb, np.full((120, 160, 3), 128, np.uint8))  # input untouched
+
+
+def test_off_table_things_and_arm_bases_are_not_parts(renderer, parts, cell: CellConfig) -> None:
+    from m2s_ros.core.perception.segment import params_for_cell
+
+    specs = parts[0]
+    block = specs[2]
+    T_float = scenes.lying_pose(_verts(block), 0.3, (-0.1, 0.0))
+    T_float[2, 3] += 0.30  # held up in the air, like a part in a gripper or an arm link
+    T_base = np.eye(4)
+    T_base[:3, 3] = [0.55, 0.0, 0.06]  # a cylinder where the right arm's base stands
+    view = renderer.render([(block["meshes"][0]["path"], T_float), (parts[1], T_base)])
+    ident = Identifier(segment_params=params_for_cell(cell))
+    ident.set_bodies(specs)
+    result = ident.detect(view.depth, view.K, view.T_world_optical)
+    assert result.detections == []
+    assert [u.resting for u in result.unknown] == [False]  # the floating block; the arm-base disc is ignored
+    assert len(result.masks()) == 0  # nothing marked in the scene image
+    assert result.to_json()["unknown"][0]["resting"] is False

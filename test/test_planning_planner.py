@@ -119,3 +119,19 @@ def test_other_arm_motion_is_avoided(planner):
     T2[:3, 3] = [-0.3, 0.25, 0.2]
     left = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T2)
     assert left.ok, left.message
+
+
+def test_insertion_contact_only_with_mating_parts(planner):
+    cell, mp = planner
+    sc = scene(cell)
+    # a base block; the stick's target presses 2 mm into its top face (a press fit)
+    sc.parts["base"] = ScenePart("base", at([-0.2, -0.25, 0.03], 0.0), [box([0.3, 0.1, 0.06])])
+    q0 = cell.arms["left_arm"].home
+    pick = mp.plan_pick("left_arm", "stick", sc, q0)
+    assert pick.ok, pick.message
+    held = Holding("stick", pick.T_tool_mesh, pick.width)
+    target = at([-0.2, -0.25, 0.06 + 0.015 - 0.002], 0.0)
+    blocked = mp.plan_place("left_arm", held, target, sc, pick.q_end)
+    assert not blocked.ok and blocked.reason in ("goal_in_collision", "straight_path_in_collision")
+    ok = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
+    assert ok.ok, (ok.reason, ok.message)

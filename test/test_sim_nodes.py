@@ -50,8 +50,9 @@ def traj(arm: str, q0, q1, T: float = 1.0) -> dict:
 
 
 def joints(cell, arm: str) -> np.ndarray:
-    m = cell.wait_for_message(f"/{arm}/joint_states", JointState, 5.0)
-    assert m is not None
+    # generous: a new subscription's discovery can take seconds on a loaded machine
+    m = cell.wait_for_message(f"/{arm}/joint_states", JointState, 15.0)
+    assert m is not None, f"no joint states from {arm} within 15 s"
     return np.array(m.position[:6])
 
 
@@ -195,7 +196,13 @@ def test_joint_trajectory_topic_and_stop_mid_motion(cell):
 
     th = threading.Thread(target=run)
     th.start()
-    time.sleep(1.0)
+    t_end = time.monotonic() + 10
+    while time.monotonic() < t_end:  # the call may take a while to arrive on a loaded machine
+        st = json.loads(cell.wait_for_message(f"/{arm}/status", String, 5.0, qos=QOS_LATCHED).data)
+        if st["busy"]:
+            break
+        time.sleep(0.05)
+    time.sleep(0.5)
     ok, _ = cell.call_trigger(f"/{arm}/stop")
     th.join(timeout=10)
     assert ok and out.get("code") == "stopped"

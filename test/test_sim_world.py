@@ -227,3 +227,30 @@ def test_fastened_subassembly_has_no_inner_contacts(world, box_mesh):
     world.unfasten("c")
     p.performCollisionDetection(physicsClientId=world.client)
     assert p.getContactPoints(uids["a"], uids["c"], physicsClientId=world.client)  # collide again once apart
+
+
+def test_a_part_may_be_fastened_to_several(world, box_mesh):
+    world.spawn_part("a", box_mesh, make_pose([-0.03, 0.0, 0.0155]))
+    world.spawn_part("b", box_mesh, make_pose([0.03, 0.0, 0.0155]))
+    world.spawn_part("bridge", box_mesh, make_pose([0.0, 0.0, 0.0455]))
+    world.fasten("bridge", "a")
+    world.fasten("bridge", "b")
+    assert world.parts["bridge"].fastened_to == "a" and set(world.parts["bridge"].joints) == {"a", "b"}
+    world.unfasten("bridge", "a")
+    assert set(world.parts["bridge"].joints) == {"b"}
+    with pytest.raises(ValueError, match="not fastened to"):
+        world.unfasten("bridge", "a")
+    world.fasten("a", "world")
+    world.remove_part("b")  # removing a part drops the fastenings to it
+    assert world.parts["bridge"].joints == {} and world.parts["a"].fastened_to == "world"
+
+
+def test_fasten_to_world_holds_in_the_air(world, box_mesh):
+    T = make_pose([0.1, 0.1, 0.3], [0.0, 0.0, np.sin(0.4), np.cos(0.4)])
+    world.spawn_part("f", box_mesh, T)
+    world.fasten("f", "world")
+    world.step(240)
+    np.testing.assert_allclose(world.part_pose("f"), T, atol=2e-3)
+    world.unfasten("f", "table")
+    world.step(240)
+    assert world.part_pose("f")[2, 3] < 0.05

@@ -92,6 +92,7 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
 
     seed_ompl(cell.seed)
     mp = MotionPlanner(cell, params, checker=checker)
+    rrt_cpu: list[float] = []
     ok, plan_ms, rrt_ms, q_ms, lengths, ratios, reasons, durations = 0, [], [], [], [], [], {}, []
     for q in queries:
         scene = PlanningScene({k: ScenePart(k, T, [v]) for k, (v, T) in q.parts.items()},
@@ -106,6 +107,7 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
             if "plan_ms" in r.stats:
                 plan_ms.append(r.stats["plan_ms"])
                 rrt_ms.append(r.stats["rrt_ms"])
+                rrt_cpu.append(r.stats["rrt_cpu_ms"])
                 lengths.append(r.stats["path_length"])
             if r.ok and r.stats.get("bound", 0) > 0:
                 ratios.append(r.stats["duration"] / r.stats["bound"])
@@ -121,6 +123,7 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
         "success": ok / max(1, len(queries)),
         "plan_ms": {"median": pct(plan_ms, 50), "p95": pct(plan_ms, 95)},
         "rrt_ms": {"median": pct(rrt_ms, 50), "p95": pct(rrt_ms, 95)},
+        "rrt_cpu_ms": {"median": pct(rrt_cpu, 50), "p95": pct(rrt_cpu, 95)},
         "query_ms": {"median": pct(q_ms, 50), "p95": pct(q_ms, 95)},
         "checks_per_s": mp.stats["checks"] / mp.stats["check_s"] if mp.stats["check_s"] else 0.0,
         "check_us": 1e6 * mp.stats["check_s"] / max(1, mp.stats["checks"]),
@@ -134,12 +137,12 @@ def run_queries(cell: CellConfig, params: dict, queries: list[Query], checker: s
 
 
 def _table(rows: list[dict]) -> str:
-    head = f"{'checker':9} {'ok':>6} {'plan ms med/p95':>16} {'rrt ms med':>10} {'query ms med':>12} " \
+    head = f"{'checker':9} {'ok':>6} {'plan ms med/p95':>16} {'rrt ms med':>10} {'rrt cpu':>7} {'query ms med':>12} " \
            f"{'checks/s':>9} {'us/check':>8} {'path rad':>8} {'dur/bound':>9}"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['checker']:9} {100 * r['success']:5.1f}% {r['plan_ms']['median']:7.1f}/{r['plan_ms']['p95']:<8.1f} "
-                     f"{r['rrt_ms']['median']:10.1f} {r['query_ms']['median']:12.0f} {r['checks_per_s']:9.0f} "
+                     f"{r['rrt_ms']['median']:10.1f} {r['rrt_cpu_ms']['median']:7.1f} {r['query_ms']['median']:12.0f} {r['checks_per_s']:9.0f} "
                      f"{r['check_us']:8.1f} {r['path_length']:8.2f} {r['duration_ratio']:9.3f}")
         if r["failures"]:
             lines.append(f"{'':9} failures: {r['failures']}")
@@ -167,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(rows))
     if a.json:
         out = {k: coal_r[k] for k in ("success", "plan_ms", "checks_per_s", "duration_ratio")}
-        out.update({k: coal_r[k] for k in ("queries", "rrt_ms", "query_ms", "check_us", "path_length", "duration_ratio_max",
+        out.update({k: coal_r[k] for k in ("queries", "rrt_ms", "rrt_cpu_ms", "query_ms", "check_us", "path_length", "duration_ratio_max",
                                            "duration_s", "failures")})
         out["pybullet"] = {k: v for k, v in pb_r.items() if k != "checker"} if pb_r else {}
         print(json.dumps(out))

@@ -37,12 +37,12 @@ def demo_items() -> list[Any]:
             generate_item("stool", 1), generate_item("chair", 1)]
 
 
-def _layout(meshes: dict[str, Any], seed: int) -> dict[str, np.ndarray]:
-    """Parts lying flat (either side up) at random yaw over the table area the camera sees well."""
+def _layout(meshes: dict[str, Any], seed: int, keep_out: tuple = ()) -> dict[str, np.ndarray]:
+    """Parts lying flat (either side up) at random yaw over the table, clear of the arm bases."""
     from m2s_ros.core.perception.scenes import simple_layout
 
     return simple_layout({k: np.asarray(m.vertices) for k, m in meshes.items()}, np.random.default_rng(seed),
-                         lo=(-0.52, -0.36), hi=(0.52, 0.36), gap=0.015)
+                         lo=(-0.55, -0.37), hi=(0.55, 0.37), gap=0.015, keep_out=keep_out)
 
 
 def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], groups: dict[str, int]
@@ -83,8 +83,10 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
     from m2s_ros.core.perception.identify import Identifier
     from m2s_ros.core.perception.render import SceneRenderer
     from m2s_ros.core.perception.scenes import LayoutError, item_bodies
+    from m2s_ros.core.perception.segment import params_for_cell
 
     cell = CellConfig.load(config)
+    seg_params = params_for_cell(cell)
     items = demo_items()
     rows: list[dict[str, Any]] = []
     seconds: list[float] = []
@@ -97,7 +99,7 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
             item = items[t % len(items)]
             if item.name not in idents:
                 specs = item_bodies(item, Path(tmp) / item.name)
-                ident = Identifier()
+                ident = Identifier(segment_params=seg_params)  # as the node runs it: this cell's workspace
                 ident.set_bodies(specs)
                 idents[item.name] = (ident, specs)
             ident, specs = idents[item.name]
@@ -105,7 +107,7 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
             lay = None
             for attempt in range(12):
                 try:
-                    lay = _layout(meshes, seed * 1000 + t * 20 + attempt)
+                    lay = _layout(meshes, seed * 1000 + t * 20 + attempt, seg_params.exclude_discs)
                     break
                 except LayoutError as e:
                     # a big item may not fit on the table at once: every third failure leaves the part that did

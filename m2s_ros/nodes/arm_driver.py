@@ -85,6 +85,8 @@ def make_backend(node: M2SNode, kind: str, arm: str) -> ArmDriverBackend:
 class ArmDriverNode(M2SNode):
     def __init__(self) -> None:
         super().__init__("arm_driver")
+        # the control thread must get the GIL soon after it wakes: Python's default hand-over is every 5 ms
+        sys.setswitchinterval(float(self.param("gil_switch_interval", 0.0005)))
         self.arm = str(self.param("arm", "left_arm"))
         if self.arm not in self.cell.arms:
             raise ValueError(f"parameter arm={self.arm!r} is not one of {list(self.cell.arms)}")

@@ -36,6 +36,8 @@ BEHIND_RESET_S = 0.25  # in real time, a stall longer than this is not caught up
 class CellSimNode(M2SNode):
     def __init__(self) -> None:
         super().__init__("cell_sim")
+        # the physics thread keeps real time only if it gets the GIL soon after it wakes (default: every 5 ms)
+        sys.setswitchinterval(float(self.param("gil_switch_interval", 0.0005)))
         self.physics_hz = float(self.param("physics_hz", 240.0))
         self.real_time = bool(self.param("real_time", True))
         self.state_rate_hz = float(self.param("state_rate_hz", 60.0))
@@ -147,6 +149,8 @@ class CellSimNode(M2SNode):
                     next_cam = max(next_cam + cam_period, clock)  # never a burst of frames after a stall
                     self._request_frame()
             except Exception as e:  # noqa: BLE001 - keep stepping; report
+                if not self.context.ok():
+                    break
                 self.get_logger().error(f"physics step failed: {type(e).__name__}: {e}")
                 time.sleep(0.01)
             if self.real_time:
@@ -206,7 +210,8 @@ class CellSimNode(M2SNode):
             try:
                 self._publish_camera(state)
             except Exception as e:  # noqa: BLE001 - a failed frame is logged, the next one is tried
-                self.get_logger().error(f"camera frame failed: {type(e).__name__}: {e}")
+                if self._running and self.context.ok():  # at shutdown the context goes first: not an error
+                    self.get_logger().error(f"camera frame failed: {type(e).__name__}: {e}")
             finally:
                 self._frame_busy.clear()
 
@@ -297,7 +302,7 @@ class CellSimNode(M2SNode):
     def _srv_unfasten(self, req: dict[str, Any]) -> dict[str, Any]:
         with self.lock:
             try:
-                self.world.unfasten(req["part"])
+                self.world.unfasten(req["part"], req.get("to"))
             except (KeyError, ValueError) as e:
                 raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
         return {"part": req["part"]}

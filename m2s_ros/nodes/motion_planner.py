@@ -98,8 +98,13 @@ class MotionPlannerNode(M2SNode):
         for arm, h in entries:
             if isinstance(h, str):  # {arm: part}: the grasp of this arm's last pick of it
                 g = self.grasped.get((arm, h))
+                if g is None and h in parts:
+                    # No pick planned here (e.g. this node restarted): the grasp from the arm's state and the pose.
+                    T_tool_mesh = np.linalg.inv(self.planner.kin[arm].fk(self.joints[arm])) @ parts[h].T_world_mesh
+                    g = Holding(h, T_tool_mesh, 0.04)
+                    self.get_logger().warning(f"{arm} holds {h}: no planned pick of it, grasp taken from its state")
                 if g is None:
-                    raise JsonServiceError("unknown_grasp", f"{arm} holds {h} but no pick of it was planned")
+                    raise JsonServiceError("unknown_part", f"{arm} holds {h}, which is not in the scene")
                 holding[arm] = g
             else:
                 holding[arm] = Holding(h["part"], pose_from_json(h["T_tool_mesh"]), float(h.get("width", 0.04)))

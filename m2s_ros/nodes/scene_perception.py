@@ -13,7 +13,8 @@ Publishes `/scene/parts` (JSON, transient-local), `/scene/part_poses` (PoseArray
 `parts`), `/scene/labeled_image` (Image rgb8, transient-local).
 
 Parameters (config `scene_perception:` section, all optional): `frame_timeout_s` (3.0), `oracle` (false: ORACLE
-mode for evaluation only, candidates from the simulator's `/sim/camera/segmentation`; replies say so).
+mode for evaluation only, candidates from the simulator's `/sim/camera/segmentation`; replies say so),
+`camera_qos` (reliable | best_effort).
 """
 from __future__ import annotations
 
@@ -24,14 +25,18 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 
 from m2s_ros.core.geometry import pose_to_pq
 from m2s_ros.core.perception import imaging
 from m2s_ros.core.perception.identify import Identifier, SceneResult
+from m2s_ros.core.perception.segment import params_for_cell
 from m2s_ros.core.perception.som import labeled_image
 from m2s_ros.ros.framework import QOS_LATCHED, QOS_SENSOR, JsonServiceError, M2SNode, dumps, run_node
+
+QOS_CAMERA = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
 class _Frame:
@@ -49,22 +54,24 @@ class ScenePerceptionNode(M2SNode):
         self.frame_timeout = float(self.param("frame_timeout_s", 3.0))
         self.oracle = bool(self.param("oracle", False))
         self.T_world_optical = self.cell.camera.pose_world()
-        self.identifier = Identifier()
+        # the table is the workspace; the arm bases (static, from the config) are not part candidates
+        self.identifier = Identifier(segment_params=params_for_cell(self.cell))
         self.bodies: list[dict[str, Any]] | None = None
         self.prior: dict[str, np.ndarray] = {}
         self.frame = _Frame()
         self._frame_lock = threading.Lock()
         self._new_frame = threading.Condition(self._frame_lock)
         self._detect_lock = threading.Lock()  # one capture at a time (2 cores)
-        self.create_subscription(Image, "/camera/color/image_raw", self._on_color, QOS_SENSOR,
-                                 callback_group=self.cb_group)
-        self.create_subscription(Image, "/camera/depth/image_raw", self._on_depth, QOS_SENSOR,
-                                 callback_group=self.cb_group)
-        self.create_subscription(CameraInfo, "/camera/color/camera_info", self._on_info, QOS_SENSOR,
+        # reliable by default: best-effort drops fragments of 1 MB depth images under load (cell_sim publishes
+        # reliable); `camera_qos: best_effort` for a driver that only offers best effort
+        qos = QOS_SENSOR if str(self.param("camera_qos", "reliable")) == "best_effort" else QOS_CAMERA
+        self.create_subscription(Image, "/camera/color/image_raw", self._on_color, qos, callback_group=self.cb_group)
+        self.create_subscription(Image, "/camera/depth/image_raw", self._on_depth, qos, callback_group=self.cb_group)
+        self.create_subscription(CameraInfo, "/camera/color/camera_info", self._on_info, qos,
                                  callback_group=self.cb_group)
         if self.oracle:
             self.get_logger().warning("ORACLE mode: candidates from /sim/camera/segmentation (evaluation only)")
-            self.create_subscription(Image, "/sim/camera/segmentation", self._on_seg, QOS_SENSOR,
+            self.create_subscription(Image, "/sim/camera/segmentation", self._on_seg, qos,
                                      callback_group=self.cb_group)
         self.pub_parts = self.json_publisher("/scene/parts", "scene_parts", latched=True)
         self.pub_poses = self.create_publisher(PoseArray, "/scene/part_poses", QOS_LATCHED)

@@ -233,10 +233,6 @@ class ArmController:
         # tracking error: the measured position against the reference at the time it was measured
         q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
         job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_then))))
-        import os
-        if os.environ.get("M2S_TRACE"):
-            with open(os.environ["M2S_TRACE"], "a") as fh:
-                fh.write(" ".join(f"{v:.5f}" for v in [now, t, reading.stamp, *q_then, *q_set, *reading.positions]) + "\n")
         if t >= job.traj.duration and reached:
             err = float(np.max(np.abs(reading.positions - job.traj.goal))) if reading is not None else np.inf
             if err <= self.goal_tolerance:

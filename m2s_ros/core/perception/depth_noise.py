@@ -29,16 +29,18 @@ class D435Noise:
     max_range_m: float = 3.0
 
 
-def depth_sigma(z: np.ndarray, focal_px: float, noise: D435Noise = D435Noise()) -> np.ndarray:
+def depth_sigma(z: np.ndarray, focal_px: float, noise: D435Noise | None = None) -> np.ndarray:
     """RMS axial noise (metres) at depth z for the model's baseline and sub-pixel accuracy."""
+    noise = noise or D435Noise()
     z = np.asarray(z, float)
     return z * z * noise.subpixel / (focal_px * noise.baseline_m)
 
 
 def apply_depth_noise(
-    depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, noise: D435Noise = D435Noise()
+    depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, noise: D435Noise | None = None
 ) -> np.ndarray:
     """Noisy copy of an ideal depth image (metres, 0 = invalid); deterministic for a given rng state."""
+    noise = noise or D435Noise()
     z = np.asarray(depth, np.float64).copy()
     valid = np.isfinite(z) & (z > 0)
     z[~valid] = 0.0

@@ -48,6 +48,8 @@ class IdentifyParams:
     min_inlier_ratio: float = 0.25  # explained share of the candidate points near the model
     min_unknown_points: int = 150
     min_unknown_extent_m: float = 0.02
+    max_rest_height_m: float = 0.15  # a candidate whose lowest point is higher is not resting on the table (a
+    # gripper, an arm link, a held part): reported as unknown, not registered
     global_registration: str = "auto"  # "auto" (when PCA hypotheses fail), "always", "never"
     ransac_iterations: int = 20000
     max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
@@ -125,11 +127,13 @@ class UnknownObject:
     candidate: int
     points: np.ndarray
     pix: np.ndarray
+    resting: bool = True  # False: off the table (an arm, a held part): not labelled in the scene image
     label: int = 0
 
     def to_json(self) -> dict[str, Any]:
         return {
             "label": self.label,
+            "resting": self.resting,
             "centroid": [float(v) for v in self.points.mean(axis=0)],
             "extent": [float(v) for v in self.points.max(0) - self.points.min(0)],
             "n_points": int(len(self.points)),
@@ -160,7 +164,7 @@ class SceneResult:
                 "pose": pose_to_json(d.T_world_body),
                 "fitness": round(float(d.hyp.fitness), 4),
                 "visible_fraction": round(float(d.hyp.visible_fraction), 4),
-                "inlier_rmse_mm": round(1e3 * float(d.hyp.rmse), 3),
+                "inlier_rmse_mm": round(1e3 * float(d.hyp.rmse), 3) if np.isfinite(d.hyp.rmse) else 0.0,
                 "n_points": int(d.hyp.n_inliers),
             })
         return out
@@ -181,6 +185,8 @@ class SceneResult:
             m[d.pix] = True
             out.append((d.label, m.reshape(h, w), True))
         for u in self.unknown:
+            if not u.resting:
+                continue
             m = np.zeros(h * w, bool)
             m[u.pix] = True
             out.append((u.label, m.reshape(h, w), False))
@@ -228,9 +234,9 @@ def build_class_model(index: int, rep: BodyModel, params: IdentifyParams) -> Cla
 class Identifier:
     """Stateless per call apart from cached class models (bodies are rebuilt only when the request changes)."""
 
-    def __init__(self, params: IdentifyParams = IdentifyParams(), segment_params: SegmentParams = SegmentParams()):
-        self.params = params
-        self.segment_params = segment_params
+    def __init__(self, params: IdentifyParams | None = None, segment_params: SegmentParams | None = None):
+        self.params = params or IdentifyParams()
+        self.segment_params = segment_params or SegmentParams()
         self._key: tuple | None = None
         self.bodies: list[BodyModel] = []
         self.classes: list[ClassModel] = []
@@ -274,7 +280,7 @@ class Identifier:
         missing += [{"id": f["id"], "reason": f["reason"]} for f in self.load_failures]
         if not candidates:
             notes.append("nothing above the table")
-        self._label(dets, unknown, K)
+        self._label(dets, unknown, fg.shape)
         return SceneResult(dets, unknown, missing, mode, time.perf_counter() - t0, len(candidates),
                            fg.shape, notes)
 
@@ -285,7 +291,8 @@ class Identifier:
         remaining = {c.index: 0 for c in self.classes}
         for b in self.bodies:
             remaining[b.shape_class] += 1
-        active = {c.index: np.ones(len(c.points), bool) for c in candidates}
+        floating = {c.index for c in candidates if np.percentile(c.points[:, 2], 1) > p.max_rest_height_m}
+        active = {c.index: np.full(len(c.points), c.index not in floating) for c in candidates}
         by_index = {c.index: c for c in candidates}
         coarse: dict[tuple[int, int], list[Hypothesis]] = {}
         fine: dict[tuple[int, int], Hypothesis | None] = {}
@@ -309,8 +316,10 @@ class Identifier:
                 if want_global and c.index not in global_done:
                     global_done.add(c.index)
                     scene_f = self._scene_features(c.points[m], obs)
+                    patches = _top_patches(np.asarray(scene_f[0].points), p.voxel_coarse_m)
                     for cm in live:
-                        hs = coarse[(c.index, cm.index)] + self._global_hyps(cm, scene_f, obs)
+                        hs = (coarse[(c.index, cm.index)] + self._patch_hyps(cm, scene_f[0], patches, obs)
+                              + self._global_hyps(cm, scene_f, obs))
                         coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                 # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
                 ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
@@ -352,6 +361,9 @@ class Identifier:
             global_done.discard(ci)
         unknown: list[UnknownObject] = []
         for c in candidates:
+            if c.index in floating:
+                unknown.append(UnknownObject(c.index, c.points, c.pix, resting=False))
+                continue
             m = active[c.index]
             if m.sum() < p.min_unknown_points:
                 continue
@@ -405,6 +417,32 @@ class Identifier:
         coarse.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * v, max_nn=30))
         coarse.orient_normals_towards_camera_location(obs.eye)
         return coarse, _fpfh(coarse, v)
+
+    def _patch_hyps(self, cm: ClassModel, coarse: Any, patches: list[tuple[np.ndarray, float, float]],
+                    obs: Observation) -> list[Hypothesis]:
+        """Poses resting on the table whose top face is one of the cluster's horizontal patches: at the patch's
+        centre, or at its corners when the patch is larger than the model (parts touching at the same height)."""
+        e_m = cm.rep.extents
+        out = []
+        for T_p, W, H in patches:
+            z_top = T_p[2, 3]
+            for R in CUBE_ROTATIONS:
+                i, j = np.nonzero(R)
+                jv = int(j[i == 2][0])
+                if abs(e_m[jv] - z_top) > max(0.012, 0.15 * e_m[jv]):
+                    continue  # the top face is not at this part's height in this orientation
+                ex, ey = e_m[int(j[i == 0][0])], e_m[int(j[i == 1][0])]
+                if ex > W + 0.6 * ex + 0.05 or ey > H + 0.6 * ey + 0.05:
+                    continue  # far larger than the patch (a patch may be partly hidden, not mostly)
+                ox = [0.0] if W <= ex + 0.01 else [-(W - ex) / 2, (W - ex) / 2]
+                oy = [0.0] if H <= ey + 0.01 else [-(H - ey) / 2, (H - ey) / 2]
+                for dx in ox:
+                    for dy in oy:
+                        T0 = T_p @ _rot4(R)
+                        T0[:3, 3] = T_p[:3, 3] + dx * T_p[:3, 0] + dy * T_p[:3, 1]
+                        T0[2, 3] = e_m[jv] / 2
+                        out.append(self._coarse(cm, coarse, T0, obs))
+        return out
 
     def _global_hyps(self, cm: ClassModel, scene_f: tuple[Any, Any], obs: Observation) -> list[Hypothesis]:
         """FPFH feature matching + RANSAC (scene -> canonical model), then the coarse ICP and score."""
@@ -507,12 +545,13 @@ class Identifier:
                 ds[i].T_world_body = T_bodies[i][j]
 
     @staticmethod
-    def _label(dets: list[Detection], unknown: list[UnknownObject], K: np.ndarray) -> None:
-        """Numbers 1..n on parts in reading order of the image (rows of ~1/6 height, then left to right)."""
+    def _label(dets: list[Detection], unknown: list[UnknownObject], shape: tuple[int, int]) -> None:
+        """Numbers 1..n on parts in reading order of the image (bands of 1/6 of its height, left to right)."""
+        h, w = shape
+
         def key(pix: np.ndarray) -> tuple[float, float]:
-            w = int(round(2 * K[0, 2])) or 1
             v, u = np.divmod(pix, w)
-            return (float(np.median(v)) // (2 * K[1, 2] / 6), float(np.median(u)))
+            return (float(np.median(v)) // (h / 6), float(np.median(u)))
 
         ordered = sorted(dets, key=lambda d: key(d.pix) if len(d.pix) else (1e9, 1e9))
         for i, d in enumerate(ordered):
@@ -520,6 +559,47 @@ class Identifier:
         dets.sort(key=lambda d: d.label)
         for j, u in enumerate(unknown):
             u.label = len(dets) + j + 1
+
+
+def _top_patches(points: np.ndarray, voxel: float, band_m: float = 0.006, min_points: int = 12
+                 ) -> list[tuple[np.ndarray, float, float]]:
+    """Horizontal top faces in a cluster: (frame at the patch centre and height, x along its long side; long
+    side; short side), from the peaks of the height histogram and the xy connected parts of each band."""
+    import cv2
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree as Tree
+
+    z = points[:, 2]
+    if len(z) < min_points:
+        return []
+    bins = np.arange(0.0, float(z.max()) + 2 * band_m, band_m / 2)
+    hist, edges = np.histogram(z, bins=bins)
+    out = []
+    for k in range(len(hist)):
+        lo, hi = hist[k - 1] if k else 0, hist[k + 1] if k + 1 < len(hist) else 0
+        if hist[k] < min_points or hist[k] < lo or hist[k] < hi:
+            continue
+        zc = float(points[(z >= edges[k]) & (z < edges[k + 1]), 2].mean())
+        band = points[np.abs(z - zc) <= band_m]
+        if len(band) < min_points:
+            continue
+        pairs = Tree(band[:, :2]).query_pairs(1.6 * voxel, output_type="ndarray")
+        from scipy.sparse import coo_matrix
+
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(band), len(band)))
+        n, lab = connected_components(g, directed=False)
+        for c in range(n):
+            q = band[lab == c]
+            if len(q) < min_points:
+                continue
+            (cx, cy), (w, h), ang = cv2.minAreaRect(q[:, :2].astype(np.float32))
+            a = np.radians(ang) + (0.0 if w >= h else np.pi / 2)
+            T = np.eye(4)
+            T[:3, 0] = [np.cos(a), np.sin(a), 0.0]
+            T[:3, 1] = [-np.sin(a), np.cos(a), 0.0]
+            T[:3, 3] = [cx, cy, zc]
+            out.append((T, float(max(w, h)), float(min(w, h))))
+    return out
 
 
 def _surface_distance(cm: ClassModel, q: np.ndarray) -> np.ndarray:
@@ -624,7 +704,7 @@ def _render_compare(obs: Observation, model_world: np.ndarray, scale: int, tol: 
 
 
 def detect_scene(bodies: list[dict[str, Any]], depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
-                 params: IdentifyParams = IdentifyParams(), segmentation: np.ndarray | None = None) -> SceneResult:
+                 params: IdentifyParams | None = None, segmentation: np.ndarray | None = None) -> SceneResult:
     """One-shot convenience: models from body specs, then detect (tests, tools)."""
     ident = Identifier(params)
     ident.set_bodies(bodies)

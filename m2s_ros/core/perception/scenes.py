@@ -113,8 +113,10 @@ def _footprint_cells(vertices: np.ndarray, T: np.ndarray, cell: float, grow: int
 
 def simple_layout(vertices: Mapping[str, np.ndarray], rng: np.random.Generator,
                   lo: tuple[float, float] = (-0.45, -0.3), hi: tuple[float, float] = (0.45, 0.3),
-                  gap: float = 0.03, max_tries: int = 1000) -> dict[str, np.ndarray]:
-    """Parts lying flat at random yaw inside [lo, hi], outlines `gap` apart; ValueError if they do not fit."""
+                  gap: float = 0.03, max_tries: int = 1000,
+                  keep_out: tuple[tuple[float, float, float], ...] = ()) -> dict[str, np.ndarray]:
+    """Parts lying flat at random yaw inside [lo, hi], outlines `gap` apart, clear of the `keep_out` discs
+    (x, y, radius: the arm bases); LayoutError if they do not fit."""
     placed: dict[str, np.ndarray] = {}
     cell = 0.01
     occupied: set[tuple[int, int]] = set()
@@ -126,6 +128,8 @@ def simple_layout(vertices: Mapping[str, np.ndarray], rng: np.random.Generator,
             T = lying_pose(v, rng.uniform(-np.pi, np.pi), tuple(rng.uniform(lo_a, hi_a)), bool(rng.random() < 0.5))
             pts = transform_points(T, v)[:, :2]
             if np.any(pts.min(0) < lo_a) or np.any(pts.max(0) > hi_a):
+                continue
+            if any(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y)) < r + gap for x, y, r in keep_out):
                 continue
             cells = _footprint_cells(v, T, cell, 0)
             grown = _footprint_cells(v, T, cell, int(np.ceil(gap / cell)))

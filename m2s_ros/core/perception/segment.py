@@ -6,7 +6,7 @@ found inside it) can be drawn back into the image (Set-of-Marks labels, masks).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -47,10 +47,11 @@ class SegmentParams:
     table_search_m: float = 0.03  # RANSAC looks for the plane among points this close to z = 0
     workspace_min: tuple[float, float, float] = (-0.62, -0.42, -0.02)
     workspace_max: tuple[float, float, float] = (0.62, 0.42, 0.6)
+    # (x, y, radius) discs of the table that are not workspace: the arm bases (static, known from the config)
+    exclude_discs: tuple[tuple[float, float, float], ...] = ()
     voxel_m: float = 0.006  # clustering resolution
     cluster_eps_m: float = 0.013
     min_cluster_points: int = 60  # at full resolution
-    extra: dict = field(default_factory=dict)
 
 
 def valid_depth(depth: np.ndarray, near: float = 0.05, far: float = 10.0) -> np.ndarray:
@@ -110,11 +111,14 @@ def fit_table_plane(points: np.ndarray, search_m: float = 0.03, rng: np.random.G
     return np.array([*n, -float(n @ c)])
 
 
-def remove_table(cloud: SceneCloud, params: SegmentParams = SegmentParams()) -> tuple[SceneCloud, np.ndarray | None]:
+def remove_table(cloud: SceneCloud, params: SegmentParams | None = None) -> tuple[SceneCloud, np.ndarray | None]:
     """Points above the table (and inside the workspace), and the plane used."""
+    params = params or SegmentParams()
     pts = cloud.points
     lo, hi = np.asarray(params.workspace_min), np.asarray(params.workspace_max)
     inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    for x, y, r in params.exclude_discs:
+        inside &= (pts[:, 0] - x) ** 2 + (pts[:, 1] - y) ** 2 > r * r
     plane = fit_table_plane(pts[inside], params.table_search_m)
     if plane is None:
         plane = np.array([0.0, 0.0, 1.0, 0.0])
@@ -133,10 +137,11 @@ def voxel_keys(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray
     return sums / counts[:, None], inverse
 
 
-def cluster(cloud: SceneCloud, params: SegmentParams = SegmentParams()) -> list[Candidate]:
+def cluster(cloud: SceneCloud, params: SegmentParams | None = None) -> list[Candidate]:
     """Euclidean clusters (DBSCAN on a voxel grid) of the points above the table, largest first."""
     import open3d as o3d
 
+    params = params or SegmentParams()
     if len(cloud.points) < params.min_cluster_points:
         return []
     centres, inverse = voxel_keys(cloud.points, params.voxel_m)
@@ -174,9 +179,19 @@ def candidates_from_segmentation(cloud: SceneCloud, segmentation: np.ndarray, mi
     return out
 
 
+def params_for_cell(cell: object, arm_base_radius_m: float = 0.15) -> SegmentParams:
+    """Segmentation settings of a cell: its table as the workspace, its arm bases excluded."""
+    sx, sy = (float(v) for v in cell.table_size[:2])  # type: ignore[attr-defined]
+    discs = tuple((float(a.base[0, 3]), float(a.base[1, 3]), arm_base_radius_m)
+                  for a in cell.arms.values())  # type: ignore[attr-defined]
+    return SegmentParams(workspace_min=(-sx / 2 - 0.02, -sy / 2 - 0.02, -0.02),
+                         workspace_max=(sx / 2 + 0.02, sy / 2 + 0.02, 0.6), exclude_discs=discs)
+
+
 def segment_scene(depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
-                  params: SegmentParams = SegmentParams()) -> tuple[list[Candidate], SceneCloud, np.ndarray]:
+                  params: SegmentParams | None = None) -> tuple[list[Candidate], SceneCloud, np.ndarray]:
     """The whole front end: (candidates, foreground cloud, depth actually used)."""
+    params = params or SegmentParams()
     d = smooth_depth(depth) if params.smooth else np.where(valid_depth(depth), depth, 0.0).astype(np.float32)
     cloud = backproject(d, K, T_world_optical)
     fg, _plane = remove_table(cloud, params)

@@ -29,8 +29,11 @@ def mark_anchor(mask: np.ndarray) -> tuple[int, int] | None:
     crop[:pad], crop[-pad:], crop[:, :pad], crop[:, -pad:] = 0, 0, 0, 0
     crop &= np.pad(cv2.dilate(mask[y0:y1, x0:x1].astype(np.uint8), np.ones((5, 5), np.uint8)), pad)
     dist = cv2.distanceTransform(crop, cv2.DIST_L2, 5)
-    v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return int(u + x0 - pad), int(v + y0 - pad)
+    # on a long thin part the whole medial line is about as deep: take its point nearest the mask's centre
+    vv, uu = np.nonzero(dist >= 0.8 * dist.max())
+    cv_, cu = np.mean(ys) - y0 + pad, np.mean(xs) - x0 + pad
+    k = int(np.argmin((vv - cv_) ** 2 + (uu - cu) ** 2))
+    return int(uu[k] + x0 - pad), int(vv[k] + y0 - pad)
 
 
 def draw_mark(img: np.ndarray, text: str, uv: tuple[int, int], box_color: tuple[int, int, int] = (0, 0, 0),

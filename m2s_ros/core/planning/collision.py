@@ -18,13 +18,13 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Protocol, Sequence
+from typing import Protocol, Sequence
 
 import numpy as np
 import pinocchio as pin
 import coal
 
-from m2s_ros.core.geometry import invert, transform_points
+from m2s_ros.core.geometry import transform_points
 from m2s_ros.core.planning.kinematics import GRIPPER_BASE, ArmKinematics
 
 log = logging.getLogger(__name__)
@@ -219,19 +219,19 @@ _ADJACENT = [
 ]
 
 
-@functools.lru_cache(maxsize=4)
-def _exclusions_cached(urdf: str, n_samples: int, seed: int) -> frozenset[frozenset[str]]:
-    from m2s_ros.core.cell_config import CellConfig
+_EXCLUSIONS: dict[tuple[str, int, int], frozenset[frozenset[str]]] = {}
 
-    cell = CellConfig.load()
-    kin = ArmKinematics(next(iter(cell.arms.values())), cell.limits, cell.tool_offset, urdf)
-    links = sorted({p.link for p in robot_pieces(kin)})
+
+def self_collision_exclusions(kin: ArmKinematics, n_samples: int = 200, seed: int = 0) -> frozenset[frozenset[str]]:
+    """Link pairs not checked for self-collision: adjacent links, the gripper with itself and link6 (bolted together;
+    four linkage pairs always touch), and pairs in contact on >= 95 % of random configurations (structural
+    contacts). The same for every arm of one URDF (the base transform does not matter), so computed once."""
+    key = (str(kin.urdf), n_samples, seed)
+    if key in _EXCLUSIONS:
+        return _EXCLUSIONS[key]
     excl = {frozenset(p) for p in _ADJACENT}
-    # The gripper is one rigid assembly for a given drive value: its links never need checking against each other
-    # or against link6, which it is bolted to (four linkage pairs always touch).
     grip = GRIPPER_LINKS | {"link6"}
     excl |= {frozenset((a, b)) for a in grip for b in grip if a != b}
-    # Pairs in contact on nearly every random configuration are structural contacts, not collisions.
     checker = CoalChecker(kin, CollisionScene(), self_exclusions=frozenset(excl))
     counts: dict[frozenset[str], int] = {}
     rng = np.random.default_rng(seed)
@@ -239,15 +239,9 @@ def _exclusions_cached(urdf: str, n_samples: int, seed: int) -> frozenset[frozen
         q = rng.uniform(kin.lower, kin.upper)
         for a, b in checker.colliding_pairs(q):
             counts[frozenset((a, b))] = counts.get(frozenset((a, b)), 0) + 1
-    for pair, c in counts.items():
-        if c >= 0.95 * n_samples:
-            excl.add(pair)
-    return frozenset(excl)
-
-
-def self_collision_exclusions(kin: ArmKinematics, n_samples: int = 200, seed: int = 0) -> frozenset[frozenset[str]]:
-    """Link pairs not checked for self-collision (same for every arm: computed once per URDF)."""
-    return _exclusions_cached(str(kin.urdf), n_samples, seed)
+    excl |= {pair for pair, c in counts.items() if c >= 0.95 * n_samples}
+    _EXCLUSIONS[key] = frozenset(excl)
+    return _EXCLUSIONS[key]
 
 
 # -- the coal checker -----------------------------------------------------------------------------------------------
@@ -298,12 +292,18 @@ class CoalChecker:
             for g in b.coal_geometries():
                 add(f"body_{b.id}", f"body:{b.id}", universe, frame0, b.T_world_body, g)
         for oa in scene.other_arms:
-            opieces = robot_pieces(oa.kin)
+            # The other arm is a static obstacle here: one hull per link (its V-HACD pieces merged) keeps the broad
+            # phase small; slightly conservative.
+            by_link: dict[str, list] = {}
+            for p in robot_pieces(oa.kin):
+                by_link.setdefault(p.link, []).append(p)
+            merged = [(ps[0], convex_from_points(np.vstack([transform_points(x.placement, x.vertices) for x in ps])))
+                      for ps in by_link.values()]
             for q in oa.configurations:
                 pin.forwardKinematics(oa.kin.model, oa.kin.data, oa.kin.full_q(q, oa.gripper))
-                for p in opieces:
-                    T = oa.kin.data.oMi[p.parent_joint].homogeneous @ p.placement
-                    add(f"other_{p.link}", f"other:{oa.kin.name}", universe, frame0, T, convex_from_points(p.vertices))
+                for p, hull in merged:
+                    T = oa.kin.data.oMi[p.parent_joint].homogeneous
+                    add(f"other_{p.link}", f"other:{oa.kin.name}", universe, frame0, T, hull)
                 if oa.held is not None:
                     T_tool = oa.kin.fk(q)
                     for g in oa.held.body.coal_geometries():

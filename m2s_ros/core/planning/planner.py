@@ -205,6 +205,20 @@ class MotionPlanner:
         )
         return make_checker(self.checker_kind, self.kin[arm], cs)
 
+    def _touching(self, scene: PlanningScene, part_id: str, margin: float = 0.005) -> list[str]:
+        """Parts whose bounding boxes come within `margin` of the part's (candidates for resting contact)."""
+        group = scene.group(part_id)
+        pts = np.vstack([scene.parts[p].world_points() for p in group])
+        lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        out = []
+        for pid, sp in scene.parts.items():
+            if pid in group:
+                continue
+            q = sp.world_points()
+            if np.all(q.max(axis=0) >= lo) and np.all(q.min(axis=0) <= hi):
+                out.append(pid)
+        return out
+
     def _held_by_other(self, arm: str, scene: PlanningScene, pid: str) -> bool:
         return any(a != arm and pid in scene.group(h.part) for a, h in scene.holding.items())
 
@@ -277,7 +291,8 @@ class MotionPlanner:
         res = plan_joint_path(lambda q: not checker.in_collision(q), q0, q1, kin.lower, kin.upper, self.settings)
         if not res.ok:
             raise _Fail(res.reason, res.message)
-        return res.path, {"rrt_ms": 1e3 * res.stats.get("rrt_s", res.plan_time), "plan_ms": 1e3 * res.plan_time,
+        return res.path, {"rrt_ms": 1e3 * res.stats.get("rrt_s", res.plan_time),
+                          "rrt_cpu_ms": 1e3 * res.stats.get("rrt_cpu_s", res.plan_time), "plan_ms": 1e3 * res.plan_time,
                           "path_length": path_length(res.path), "checks": res.n_checks}
 
     # -- public API ------------------------------------------------------------------------------------------------
@@ -355,8 +370,9 @@ class MotionPlanner:
                     grasp = self._trajectory(down, free, straight=True)
                     hold = Holding(part_id, g.T_tool_mesh(T_world_mesh), g.width)
                     closed = gripper_drive_for_width(g.width, self.limits)
-                    # Lift: the part leaves the table (and whatever it rests on) it may touch at first.
-                    under = {frozenset((part_id, TABLE_ID))} | {frozenset((part_id, p)) for p in scene.parts}
+                    # Lift: the part leaves the table and whatever it rests on or leans against, which it may touch.
+                    under = {frozenset((part_id, TABLE_ID))} | {frozenset((part_id, p)) for p in
+                                                                  self._touching(scene, part_id)}
                     lift_checker = self._checker(arm, scene, held=hold, gripper=closed, allowed=under)
                     up = self._straight(arm, down[-1], g.T_world_tool, g.lifted(gs.lift_distance), lift_checker)
                     lift = self._trajectory(up, lift_checker, straight=True)

@@ -175,9 +175,10 @@ def plan_joint_path(
     for i in range(dim):
         start[i], goal[i] = float(qs[i]), float(qg[i])
     ss.setStartAndGoalStates(start, goal)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     status = ss.solve(float(settings.time_limit))
     t_solve = time.perf_counter() - t0
+    cpu_solve = time.process_time() - c0  # CPU time: what the solve costs on an idle core
     n_solve = counter[0]
     if not ss.haveExactSolutionPath():
         return PathResult(None, "timeout", f"RRT-Connect found no path in {settings.time_limit:.2f} s ({status})",
@@ -208,7 +209,7 @@ def plan_joint_path(
             return PathResult(None, "verify_failed", "the planned path failed the fine collision re-check",
                               plan_time=t_total, n_checks=counter[0])
     return PathResult(path, "", "", plan_time=t_total, n_checks=counter[0],
-                      stats={"rrt_s": t_solve, "rrt_checks": n_solve, "waypoints_raw": len(raw), "waypoints": len(path)})
+                      stats={"rrt_s": t_solve, "rrt_cpu_s": cpu_solve, "rrt_checks": n_solve, "waypoints_raw": len(raw), "waypoints": len(path)})
 
 
 def _states(p, dim: int) -> np.ndarray:
@@ -234,6 +235,7 @@ def plan_object_path(
     time_limit: float = 2.0,
     range_: float = 0.1,
     simplify: bool = True,
+    _tries: int = 3,
 ) -> PathResult:
     """The part alone moves from start_pose to goal_pose (T_world_mesh) in SE(3) without hitting `obstacles`.
 
@@ -322,6 +324,21 @@ def plan_object_path(
         ss.simplifySolution(0.05)
     sol = ss.getSolutionPath()
     sol.interpolate(max(2, int(np.ceil(sol.length() / resolution))))
-    poses = np.array([to_T(sol.getState(k)) @ T_c_mesh for k in range(sol.getStateCount())])
+    centres = [to_T(sol.getState(k)) for k in range(sol.getStateCount())]
+    # The planner checked its edges every `resolution`; the returned states (and the midpoints between them) must
+    # all be valid too, else plan again at half the resolution.
+    mids = []
+    for k in range(sol.getStateCount() - 1):
+        m = space.allocState()
+        space.interpolate(sol.getState(k), sol.getState(k + 1), 0.5, m)
+        mids.append(to_T(m))
+    if not all(pose_valid(T) for T in centres[1:-1] + mids):
+        if _tries <= 1:
+            return PathResult(None, "verify_failed", "the SE(3) path failed its fine re-check",
+                              plan_time=time.perf_counter() - t0, n_checks=counter[0])
+        return plan_object_path(body, start_pose, goal_pose, obstacles, bounds=bounds, allowed=allowed,
+                                contact_tolerance=contact_tolerance, resolution=resolution / 2, time_limit=time_limit,
+                                range_=range_, simplify=simplify, _tries=_tries - 1)
+    poses = np.array([T @ T_c_mesh for T in centres])
     poses[0], poses[-1] = start_pose, goal_pose
     return PathResult(poses, "", "", plan_time=time.perf_counter() - t0, n_checks=counter[0])

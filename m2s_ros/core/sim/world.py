@@ -131,8 +131,12 @@ class _Part:
     mesh: str
     T_mesh_com: np.ndarray  # the body's inertial frame in the mesh frame (pybullet reports COM poses)
     static: bool
-    fastened_to: str | None = None
-    fasten_cid: int | None = None
+    joints: dict[str, int] = field(default_factory=dict)  # fastened to (part id | "world") -> constraint id
+
+    @property
+    def fastened_to(self) -> str | None:
+        """The first thing this part was fastened to (None when free)."""
+        return next(iter(self.joints), None)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -364,10 +368,10 @@ class CellWorld:
             if a.hold_part == id:
                 self._release(a)
         for other in self.parts.values():
-            if other.fastened_to == id:
-                self.unfasten(other.id)
-        if part.fasten_cid is not None:
-            self.unfasten(id)
+            if id in other.joints:
+                self.unfasten(other.id, id)
+        for to in list(part.joints):
+            self.unfasten(id, to)
         p.removeBody(part.uid, physicsClientId=self.client)
         self._uid_to_index.pop(part.uid, None)
         del self.parts[id]
@@ -390,10 +394,14 @@ class CellWorld:
     def _fixed(self, parent: int, parent_link: int, child: int) -> int:
         """Fixed constraint holding `child` where it is now relative to (parent, link); parent -1 = world."""
         T_child = self._com_pose(child)
-        T_parent = self._com_pose(parent, parent_link) if parent >= 0 else np.eye(4)
-        pos, quat = pose_to_pq(invert(T_parent) @ T_child)
-        cid = p.createConstraint(parent, parent_link, child, -1, p.JOINT_FIXED, [0, 0, 0], pos.tolist(), [0, 0, 0],
-                                 quat.tolist(), [0, 0, 0, 1], physicsClientId=self.client)
+        if parent < 0:  # PyBullet's form for "body to world": the body is the parent, the world the child
+            pos, quat = pose_to_pq(T_child)
+            cid = p.createConstraint(child, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos.tolist(),
+                                     [0, 0, 0, 1], quat.tolist(), physicsClientId=self.client)
+        else:
+            pos, quat = pose_to_pq(invert(self._com_pose(parent, parent_link)) @ T_child)
+            cid = p.createConstraint(parent, parent_link, child, -1, p.JOINT_FIXED, [0, 0, 0], pos.tolist(),
+                                     [0, 0, 0], quat.tolist(), [0, 0, 0, 1], physicsClientId=self.client)
         p.changeConstraint(cid, maxForce=2000.0, physicsClientId=self.client)
         return cid
 
@@ -403,7 +411,7 @@ class CellWorld:
         while todo:
             x = todo.pop()
             for other in self.parts.values():
-                linked = other.fastened_to == x or (self.parts[x].fastened_to == other.id)
+                linked = x in other.joints or other.id in self.parts[x].joints
                 if linked and other.id not in group:
                     group.add(other.id)
                     todo.append(other.id)
@@ -416,11 +424,13 @@ class CellWorld:
                                          physicsClientId=self.client)
 
     def fasten(self, part: str, to: str) -> None:
-        """Join `part` to part `to` (or to "world"/"table") where it is now, by a fixed constraint."""
+        """Join `part` to part `to` (or to "world"/"table") where it is now, by a fixed constraint. A part may be
+        fastened to several others; joining two parts already joined (directly or through others) is refused."""
         pa = self._part(part)
-        if pa.fasten_cid is not None:
-            raise ValueError(f"part {part!r} is already fastened to {pa.fastened_to!r}")
         if to in ("world", "table"):
+            to = "world"
+            if to in pa.joints:
+                raise ValueError(f"part {part!r} is already fastened to the world")
             parent = -1
         else:
             if to == part:
@@ -430,18 +440,22 @@ class CellWorld:
                 raise ValueError(f"{part!r} and {to!r} are already joined")
             # parts joined rigidly touch or overlap a little: contacts inside a subassembly would fight the joint
             self._collide_groups(self.fastened_group(part), self.fastened_group(to), False)
-        pa.fasten_cid = self._fixed(parent, -1, pa.uid)
-        pa.fastened_to = to
+        pa.joints[to] = self._fixed(parent, -1, pa.uid)
 
-    def unfasten(self, part: str) -> None:
+    def unfasten(self, part: str, to: str | None = None) -> None:
+        """Undo `fasten(part, to)`; without `to`, every fastening made with `part` as the first argument."""
         pa = self._part(part)
-        if pa.fasten_cid is None:
+        if not pa.joints:
             raise ValueError(f"part {part!r} is not fastened")
-        p.removeConstraint(pa.fasten_cid, physicsClientId=self.client)
-        to = pa.fastened_to
-        pa.fasten_cid, pa.fastened_to = None, None
-        if to in self.parts:
-            self._collide_groups(self.fastened_group(part), self.fastened_group(to), True)
+        if to in ("world", "table"):
+            to = "world"
+        targets = list(pa.joints) if to is None else [to]
+        for t in targets:
+            if t not in pa.joints:
+                raise ValueError(f"part {part!r} is not fastened to {t!r}")
+            p.removeConstraint(pa.joints.pop(t), physicsClientId=self.client)
+            if t in self.parts:
+                self._collide_groups(self.fastened_group(part), self.fastened_group(t), True)
 
     # -- grasp assist (simulation aid) -------------------------------------------------------------------------
     def _between_fingers(self, a: _Arm, margin: float = 0.004) -> str | None:

@@ -1,0 +1,55 @@
+"""`m2s-eval pose` and `m2s-bench pose` command lines on a tiny generated dataset and tiny checkpoints."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from m2s_ros.core.model.checkpoint import save_checkpoint
+from m2s_ros.core.model.net import ModelConfig, build_model
+
+TINY = dict(image_size=64, n_points=128, width_mult=0.35, aspp_channels=32, d_model=64, sa1=(32, 8), sa2=(8, 8),
+            point_widths1=(32, 32), point_widths2=(64, 64), point_widths3=(64,), n_heads=4, ff_dim=128,
+            head_hidden=(64, 32))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from m2s_ros.core.furniture.dataset import DatasetConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("pose_data")
+    generate_dataset(DatasetConfig(families=["chair", "stool"], items=4, divisions=1, cameras=2, seed=5,
+                                   test_fraction=0.5, image_size=64, points=128), root, progress=False)
+    return root
+
+
+def _ckpt(path, variant):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(variant=variant, **TINY))
+    return save_checkpoint(path, model, {"name": variant}, {"train_time_s": 60.0, "step": 5, "samples_seen": 80},
+                           fp16=True)
+
+
+def test_pose_eval_json_keyed_by_method_then_family(tiny_data, tmp_path, capsys):
+    from m2s_ros.evaluation.pose_eval import main
+
+    a = _ckpt(tmp_path / "a.pt", "ours")
+    b = _ckpt(tmp_path / "b.pt", "no_image")
+    assert main(["--data", str(tiny_data), "--checkpoint", str(a), "--checkpoint", f"mean_max={b}", "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    res = json.loads(out[-1])
+    assert set(res) == {"ours", "mean_max"}
+    assert set(res["ours"]) == {"chair", "stool", "all"}
+    m = res["ours"]["all"]
+    assert {"GD", "RMSE", "CD", "PA", "PA_step"} <= set(m) and 0.0 <= m["PA"] <= 1.0
+    assert any("1.0 min" in line for line in out)  # the table says how long each trained
+
+
+def test_pose_bench_json(tmp_path, capsys):
+    from m2s_ros.evaluation.pose_bench import main
+
+    ck = _ckpt(tmp_path / "c.pt", "ours")
+    assert main(["--checkpoint", str(ck), "--components", "2", "3", "--repeats", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(res["latency"]) == {"2", "3"} and res["latency"]["2"]["median_ms"] > 0
