@@ -94,5 +94,6 @@ motion_planner:
       cartesian_step: 0.005               # m between IK points on straight tool motions
       max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
       preplace_distance: 0.08             # m before the target, against the insertion direction
-      max_grasp_candidates: 4
+      max_grasp_candidates: 4            # feasible grasps ranked (IK + collision-free at grasp and pre-grasp)
+      max_grasp_attempts: 40             # candidates tried at most
       ik_seeds: 8

@@ -19,15 +19,16 @@ log = logging.getLogger("m2s_ros.demo")
 
 
 def run_demo(config: str | None = None, domain_id: int | None = None, job: str | None = None,
-             quiet: bool = False, timeout_s: float = 900.0) -> dict[str, Any]:
+             quiet: bool = False, timeout_s: float = 900.0, nodes: list[str] | None = None) -> dict[str, Any]:
     """Assemble `job` (default config/jobs/stool.yaml) with every node in its own process; returns the summary."""
     t0 = time.monotonic()
     say = (lambda *_a: None) if quiet else (lambda m: print(m, flush=True))
     domain = domain_id if domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
     node_args = {"assembly_executive": ["-p", f"job:={job}"]} if job else {}
-    say(f"m2s-cell demo: starting {len(DEFAULT_NODES)} nodes in ROS domain {domain} ...")
+    nodes = nodes or DEFAULT_NODES
+    say(f"m2s-cell demo: starting {len(nodes)} nodes in ROS domain {domain} ...")
     try:
-        with running_cell(nodes=DEFAULT_NODES, domain_id=domain, config=config, node_args=node_args) as cell:
+        with running_cell(nodes=nodes, domain_id=domain, config=config, node_args=node_args) as cell:
             say(f"m2s-cell demo: cell up in {time.monotonic() - t0:.0f} s (logs: {cell.orchestrator.run_dir})")
             stop = threading.Event()
 

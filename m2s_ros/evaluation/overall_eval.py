@@ -175,11 +175,13 @@ def run_item(entry: dict, row: RowSpec, *, dataset: Path, recorded: Path, estima
     res["tree"] = graph.tree
     crops = manual_crops(entry, dataset)
     errors = {}
+    # Which image each step of the graph has (counted for every step, run or not).
+    for s in steps:
+        has = frozenset(frozenset(c) for c in s.children) in crops
+        res["images"]["manual_crop" if has else "drawn"] += 1
     for s in steps:
         children = [list(c) for c in s.children]
-        comps = frozenset(frozenset(c) for c in children)
-        crop = crops.get(comps)
-        res["images"]["manual_crop" if crop is not None else "drawn"] += 1
+        crop = crops.get(frozenset(frozenset(c) for c in children))
         image = None
         if not gt:
             image = load_image(crop) if crop is not None else step_drawing(item, list(s.parts), seed=seed + 1000 + s.id,
@@ -320,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                 "drawn": sum(r["images"]["drawn"] for r in results)}
         row.update(per_category=per_cat, average=avg, items=len(results), failures=reasons, images=imgs,
                    steps_done=sum(r["steps_done"] for r in results), steps_total=sum(r["steps_total"] for r in results))
+        cds = [v["chamfer"] for r in results for v in r.get("errors", {}).values()]
+        row["median_chamfer_m"] = round(float(np.median(cds)), 4) if cds else None
         rows_out.append(row)
         details[k] = results
     if bar is not None:

@@ -33,6 +33,7 @@ class GraspSettings:
     table_clearance: float = 0.004  # m, tool point (closed fingertips) above the table
     stick_offsets: tuple[float, ...] = (0.0, 0.25, -0.25, 0.45, -0.45)  # fractions of the half length
     board_offsets: tuple[float, ...] = (0.0, 0.35, -0.35)
+    edge_tilts: tuple[float, ...] = (0.0, 0.6)  # rad: the edge approach turned about the edge (down, from above)
 
     @staticmethod
     def from_params(p: dict) -> "GraspSettings":
@@ -74,6 +75,12 @@ def _frame(z: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(y, z), y, z, p
     return T
+
+
+def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """v turned by `angle` about the unit `axis` (Rodrigues)."""
+    k = axis / np.linalg.norm(axis)
+    return v * np.cos(angle) + np.cross(k, v) * np.sin(angle) + k * (k @ v) * (1 - np.cos(angle))
 
 
 def part_shape(points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -133,11 +140,20 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
                     if approach @ Z > 0.3:  # would come from below the part
                         continue
                     edge = hi[ai] if sign > 0 else -lo[ai]
-                    for k, off in enumerate(s.board_offsets):
-                        p = centre + d * (edge - s.edge_depth) + V[:, other] * off * ext[other] / 2
-                        top_down = float(-approach @ Z)  # 1 for a top-down edge grasp
-                        prior = 0.8 - 0.1 * k + 0.15 * top_down
-                        for flip in (1.0, -1.0):
-                            out.append(Grasp(_frame(approach, flip * thin, p), width, "board_edge", prior))
+                    along = V[:, other]  # the edge's direction
+                    for tilt in s.edge_tilts:
+                        for tsign in ((1.0, -1.0) if tilt else (1.0,)):
+                            # Turn approach and closing axis about the edge: a flat board's edge can then be taken
+                            # from above at an angle (the lower finger under an overhang, the wrist higher).
+                            a = _rotate(approach, along, tsign * tilt)
+                            if a @ Z > 0.3:  # would come from below
+                                continue
+                            y = _rotate(thin, along, tsign * tilt)
+                            for k, off in enumerate(s.board_offsets):
+                                p = centre + d * (edge - s.edge_depth) + along * off * ext[other] / 2
+                                prior = 0.8 - 0.1 * k + 0.15 * float(-a @ Z) - 0.1 * (tilt > 0)
+                                for flip in (1.0, -1.0):
+                                    out.append(Grasp(_frame(a, flip * y, p), width / max(np.cos(tilt), 0.5),
+                                                     "board_edge", prior))
     out.sort(key=lambda g: -g.prior)
     return out

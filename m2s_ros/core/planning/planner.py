@@ -160,6 +160,7 @@ class MotionPlanner:
         self.preplace = float(params.get("preplace_distance", 0.08))
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
         self.ik_seeds = int(params.get("ik_seeds", 8))
+        self.max_grasp_attempts = int(params.get("max_grasp_attempts", 40))
         self.table = table_body(cell.table_size)
         self.stats = {"checks": 0, "check_s": 0.0}
 
@@ -331,7 +332,7 @@ class MotionPlanner:
         cands = grasp_candidates(pts, self.grasp_settings, table_z=0.0)
         checker = self._checker(arm, scene)
         ranked = []
-        for g in cands:
+        for g in cands[: self.max_grasp_attempts]:
             if len(ranked) >= self.max_grasps:
                 break
             try:
