@@ -89,11 +89,12 @@ motion_planner:
         approach_distance: 0.10           # m, pre-grasp back along the approach
         lift_distance: 0.10               # m
         table_clearance: 0.004            # m
+        edge_tilts: [0.0]                 # rad; add e.g. 0.6 to also take overhanging board edges from above
       trajectory_dt: 0.02                 # s between trajectory points
       speed_scale: 1.0                    # fraction of the velocity limits (accelerations scale with its square)
       cartesian_step: 0.005               # m between IK points on straight tool motions
       max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
       preplace_distance: 0.08             # m before the target, against the insertion direction
       max_grasp_candidates: 4            # feasible grasps ranked (IK + collision-free at grasp and pre-grasp)
-      max_grasp_attempts: 40             # candidates tried at most
+      max_grasp_attempts: 24             # candidates tried at most (bounds the time to say no_grasp)
       ik_seeds: 8

@@ -26,16 +26,16 @@ def _seat_item(extra: str = "") -> Item:
     tree: list = [[0, 2], 1]
     conns = [(0, 1), (0, 2)]
     if extra == "cage":
-        # A closed hollow box (3) on the seat around a small cube (4) that rests on the seat: the cube's target is
-        # free, but every way in crosses the cage's walls (the cage is no mate of the cube).
+        # A closed hollow box (3) on the seat around a small cube (4) held in its middle: the cube's target is
+        # free, but every way in crosses the cage's walls (the cube touches nothing: the cage is no mate of it).
         walls = [_box((0.14, 0.14, 0.005), (-0.1, 0, 0.4225)), _box((0.14, 0.14, 0.005), (-0.1, 0, 0.5575)),
                  _box((0.005, 0.14, 0.14), (-0.1675, 0, 0.49)), _box((0.005, 0.14, 0.14), (-0.0325, 0, 0.49)),
                  _box((0.14, 0.005, 0.14), (-0.1, 0.0675, 0.49)), _box((0.14, 0.005, 0.14), (-0.1, -0.0675, 0.49))]
         cage = trimesh.util.concatenate(walls)
-        cube = _box((0.04, 0.04, 0.04), (-0.1, 0, 0.45))  # 2.5 cm inside every wall
+        cube = _box((0.04, 0.04, 0.04), (-0.1, 0, 0.49))  # 4.25 cm inside every wall
         meshes += [cage, cube]
         tree = [[[0, 2], 1, 3], 4]
-        conns += [(0, 3), (3, 4)]  # the cube sits on the cage's floor
+        conns += [(0, 3)]
     n = len(meshes)
     return Item(name="test_seat", family="chair", meshes=meshes, assembly_tree=tree, equivalence=list(range(n)),
                 connections=conns, up_axis="z")
@@ -47,7 +47,7 @@ def _run(scene: Scene, item: Item, estimator_for=None):
     g = AssemblyGraph.from_nested(item.assembly_tree, item.parts_ct)
     outs = []
     for s in g.steps():
-        est = estimator_for(s) if estimator_for else scene.gt_estimator([])
+        est = estimator_for(s) if estimator_for else scene.gt_estimator()
         o = scene.run_step([list(c) for c in s.children], est)
         outs.append(o)
         if not o.ok:
@@ -57,7 +57,7 @@ def _run(scene: Scene, item: Item, estimator_for=None):
 
 def _shifted(scene: Scene, part: int, delta) -> callable:
     """Ground truth, except that the component holding `part` is displaced by `delta` (item frame, metres)."""
-    gt = scene.gt_estimator([])
+    gt = scene.gt_estimator()
 
     def est(image, clouds, equiv):
         Tc, Tb = gt(image, clouds, equiv)
@@ -103,7 +103,7 @@ def test_ground_truth_poses_assemble_the_item():
 def test_all_at_once_nearest_next_with_ground_truth():
     item = _seat_item()
     scene = Scene(item, Thresholds(time_limit=1.0))
-    o, done = scene.run_all_at_once(scene.gt_estimator([]))
+    o, done = scene.run_all_at_once(scene.gt_estimator())
     assert o.ok and done == 2, o.failure
 
 

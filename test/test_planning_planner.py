@@ -91,9 +91,12 @@ def test_unreachable_gives_reasons(planner):
     sc = scene(cell)
     sc.parts["far"] = ScenePart("far", at([1.5, 0.0, 0.015], 0.0), [box([0.3, 0.03, 0.03])])
     sc.parts["wide"] = ScenePart("wide", at([-0.1, -0.2, 0.1], 0.0), [box([0.3, 0.2, 0.2])])
+    # a board lying flat on the table: its edges cannot be taken without a finger under it
+    sc.parts["flat"] = ScenePart("flat", at([-0.25, -0.05, 0.01], 0.0), [box([0.3, 0.2, 0.02])])
     q0 = cell.arms["left_arm"].home
     assert mp.plan_pick("left_arm", "far", sc, q0).reason == "no_grasp"
     assert mp.plan_pick("left_arm", "wide", sc, q0).reason == "no_grasp"
+    assert mp.plan_pick("left_arm", "flat", sc, q0).reason == "no_grasp"
     assert mp.plan_pick("left_arm", "nothing", sc, q0).reason == "unknown_part"
     assert mp.plan_pick("middle_arm", "stick", sc, q0).reason == "unknown_arm"
     T = np.eye(4)

@@ -157,7 +157,7 @@ def run_item(entry: dict, row: RowSpec, *, dataset: Path, recorded: Path, estima
         if not gt:
             image = step_drawing(item, list(range(item.parts_ct)), seed=seed, size=image_size)
             res["images"]["drawn"] = 1
-        o, done = scene.run_all_at_once(scene.gt_estimator([]) if gt else estimator, image)
+        o, done = scene.run_all_at_once(scene.gt_estimator() if gt else estimator, image)
         res.update(success=o.ok, steps_done=done, plan_s=round(o.plan_time, 2))
         if o.failure:
             res.update(reason=o.failure.reason, message=o.failure.message)
@@ -187,7 +187,7 @@ def run_item(entry: dict, row: RowSpec, *, dataset: Path, recorded: Path, estima
             image = load_image(crop) if crop is not None else step_drawing(item, list(s.parts), seed=seed + 1000 + s.id,
                                                                            size=image_size)
         try:
-            o = scene.run_step(children, scene.gt_estimator([]) if gt else estimator, image)
+            o = scene.run_step(children, scene.gt_estimator() if gt else estimator, image)
         except ValueError as e:  # a graph that names a component not built (cannot happen for a valid tree)
             res.update(reason="bad_graph", message=str(e))
             return res

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,8 @@ class RosCellPort:
         self.bodies: dict[str, Body] = {}
         self.retreat: dict[str, dict] = {}
         self.held: dict[str, str] = {}
+        self._plans: dict[str, tuple[str, dict, dict]] = {}  # body -> (arm, pick plan, place plan)
+        self.mating: dict[str, list[str]] = {}  # body -> bodies it may touch at its target (the step's base)
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
@@ -47,7 +50,7 @@ class RosCellPort:
 
     def _body_json(self, b: Body) -> dict[str, Any]:
         return {"id": b.id, "meshes": [{"path": str(self.prepared.mesh_path(p)), "pose": pose_to_json(b.offsets[p]),
-                                        "part": p} for p in b.parts]}
+                                        "part": f"p{p}"} for p in b.parts]}
 
     def _execute(self, arm: str, trajectory: dict[str, Any]) -> None:
         try:
@@ -99,12 +102,51 @@ class RosCellPort:
         return {c["id"]: (pose_from_json(c["T_cam_canon"]), pose_from_json(c["T_mesh_canon"]))
                 for c in rep["components"]}
 
-    def pick(self, arm: str, body: Body) -> None:
+    def plan_transfer(self, arms: list[str], body: Body, targets: list[np.ndarray],
+                      mating: list[str] = ()) -> tuple[str, np.ndarray]:
+        """Plan pick then place (nothing moves) for each arm and each symmetric target; keep the first that works."""
+        self.mating[body.id] = list(mating)
         self._set_scene()
-        try:
-            plan = self._json("/motion_planner/plan_pick", {"arm": arm, "part_id": body.id}, timeout=60.0)
-        except JsonServiceError as e:
-            raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"pick {body.id} with {arm}: {e.message}") from e
+        errors: list[tuple[str, str]] = []
+        for arm in arms:
+            try:
+                pick = self._json("/motion_planner/plan_pick", {"arm": arm, "part_id": body.id, "register": False},
+                                  timeout=60.0)
+            except JsonServiceError as e:
+                errors.append((e.code, f"{arm}: {e.code}: {e.message}"))
+                continue
+            q_lift = pick["lift"]["points"][-1]["positions"]
+            place_errors = []
+            for k, target in enumerate(targets):
+                req = {"arm": arm, "part_id": body.id, "target_pose": pose_to_json(target), "q_start": q_lift,
+                       "register": False, "mating": self.mating.get(body.id, [])}
+                if pick.get("object_in_tool"):
+                    req["object_in_tool"] = pick["object_in_tool"]
+                try:
+                    place = self._json("/motion_planner/plan_place", req, timeout=60.0)
+                except JsonServiceError as e:
+                    place_errors.append((e.code, e.message))
+                    continue
+                self._plans[body.id] = (arm, pick, place)
+                self.record.event("transfer_planned", body=body.id, arm=arm, symmetric_variant=k,
+                                  tried=len(place_errors) + 1)
+                return arm, target
+            codes = sorted({c for c, _ in place_errors})
+            errors.append((place_errors[0][0], f"{arm}: place failed for all {len(targets)} symmetric targets "
+                                               f"({', '.join(codes)}: {place_errors[0][1]})"))
+        code = errors[0][0] if errors else "no_path"
+        raise StepFailure(_PLAN_REASONS.get(code, "no_path"), f"{body.id}: " + "; ".join(m for _c, m in errors))
+
+    def pick(self, arm: str, body: Body) -> None:
+        cached = self._plans.get(body.id)
+        if cached and cached[0] == arm:
+            plan = cached[1]
+        else:
+            self._set_scene()
+            try:
+                plan = self._json("/motion_planner/plan_pick", {"arm": arm, "part_id": body.id}, timeout=60.0)
+            except JsonServiceError as e:
+                raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"pick {body.id} with {arm}: {e.message}") from e
         self._gripper(arm, False)
         self._execute(arm, plan["approach"])
         self._gripper(arm, True)
@@ -114,13 +156,18 @@ class RosCellPort:
 
     def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
         self.node.publish_targets({body.id: T_world_target})
-        req = {"arm": arm, "part_id": body.id, "target_pose": pose_to_json(T_world_target)}
-        if self.node.object_in_tool.get(arm):
-            req["object_in_tool"] = self.node.object_in_tool[arm]
-        try:
-            plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
-        except JsonServiceError as e:
-            raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
+        cached = self._plans.pop(body.id, None)
+        if cached and cached[0] == arm:
+            plan = cached[2]
+        else:
+            req = {"arm": arm, "part_id": body.id, "target_pose": pose_to_json(T_world_target),
+                   "mating": self.mating.get(body.id, [])}
+            if self.node.object_in_tool.get(arm):
+                req["object_in_tool"] = self.node.object_in_tool[arm]
+            try:
+                plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
+            except JsonServiceError as e:
+                raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
         self._execute(arm, plan["carry"])
         if plan.get("insert"):
             self._execute(arm, plan["insert"])
@@ -156,7 +203,7 @@ class AssemblyExecutive(M2SNode):
         self._cancel = threading.Event()
         self._confirm = threading.Event()
         self._current = "idle"
-        self._clients: dict[str, Any] = {}
+        self._json_clients: dict[str, Any] = {}
         self._truth: dict[str, np.ndarray] = {}
         self._truth_event = threading.Event()
         self._labeled: Image | None = None
@@ -174,9 +221,9 @@ class AssemblyExecutive(M2SNode):
 
     # -- plumbing -----------------------------------------------------------------------------------------------------
     def json_client_cached(self, name: str) -> Any:
-        if name not in self._clients:
-            self._clients[name] = self.json_client(name)
-        return self._clients[name]
+        if name not in self._json_clients:
+            self._json_clients[name] = self.json_client(name)
+        return self._json_clients[name]
 
     def _on_truth(self, msg: dict[str, Any]) -> None:
         self._truth = {p["id"]: pose_from_json(p["pose"]) for p in msg.get("parts", [])}
@@ -248,7 +295,7 @@ class AssemblyExecutive(M2SNode):
             res.success = summary["steps_done"] == summary["steps_total"]
             res.message = json.dumps(summary)
         except Exception as e:  # noqa: BLE001 - report the reason, keep the node
-            self.get_logger().error(f"/assemble failed: {type(e).__name__}: {e}")
+            self.get_logger().error(f"/assemble failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
             self.status("failed", f"{type(e).__name__}: {e}")
             res.success = False
             res.message = json.dumps({"steps_done": 0, "steps_total": 0, "error": f"{type(e).__name__}: {e}"})

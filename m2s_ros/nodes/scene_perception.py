@@ -143,6 +143,8 @@ class ScenePerceptionNode(M2SNode):
 
     # -- services -------------------------------------------------------------------------------------------
     def on_detect(self, req: dict[str, Any]) -> dict[str, Any]:
+        if req["bodies"] != self.bodies:
+            self.prior = {}  # last poses keep equivalent instances stable only within one job's bodies
         self.bodies = req["bodies"]
         return self._capture(time.monotonic(), publish=bool(req.get("publish", True)))
 

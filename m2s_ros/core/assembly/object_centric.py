@@ -84,19 +84,11 @@ class MeshBody:
     id: str
     T_world_body: np.ndarray
     meshes: list[trimesh.Trimesh] = field(default_factory=list)
-    box: np.ndarray | None = None  # full extents of a box centred at the body frame (the floor)
 
     def coal_geometries(self) -> list:
-        import coal
-
-        if self.box is not None:
-            return [coal.Box(*[float(x) for x in self.box])]
         return [bvh_of(m.vertices, m.faces) for m in self.meshes if len(m.faces)]
 
     def all_points(self) -> np.ndarray:
-        if self.box is not None:
-            h = np.asarray(self.box) / 2
-            return np.array([[sx * h[0], sy * h[1], sz * h[2]] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
         return np.concatenate([np.asarray(m.vertices, float) for m in self.meshes])
 
 
@@ -125,7 +117,7 @@ def bodies_touch(a: MeshBody, b: MeshBody, margin: float) -> bool:
 def pose_free(body: MeshBody, T_world_body: np.ndarray, obstacles: Sequence[MeshBody], allowed: set[str],
               tolerance: float) -> bool:
     """The body at T_world_body hits no obstacle outside `allowed` (penetration up to `tolerance` tolerated)."""
-    moved = MeshBody(body.id, T_world_body, body.meshes, body.box)
+    moved = MeshBody(body.id, T_world_body, body.meshes)
     return not any(bodies_touch(moved, o, -tolerance) for o in obstacles if o.id not in allowed)
 
 
@@ -291,8 +283,10 @@ class Scene:
         return [ids.setdefault(self.equiv_key(c), len(ids)) for c in comps]
 
     # -- estimators ------------------------------------------------------------------------------------------------
-    def gt_estimator(self, comps: Sequence[tuple[int, ...]]) -> Estimator:
-        """Perfect poses: every component's body frame is the item frame (camera = item frame, identity)."""
+    @staticmethod
+    def gt_estimator() -> Estimator:
+        """Perfect poses: every component's body frame is the item frame, and the camera frame is taken to be the
+        item frame (any fixed camera gives the same targets: the base alignment cancels it)."""
 
         def est(image, clouds, equiv):
             frames = [pca_canonical_frame(c) for c in clouds]

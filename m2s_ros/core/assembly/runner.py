@@ -17,6 +17,7 @@ import trimesh
 
 from m2s_ros.core.assembly.alignment import ComponentEstimate, choose_base, pose_error, world_targets
 from m2s_ros.core.assembly.run_record import RunRecord
+from m2s_ros.core.assembly.symmetry import mesh_symmetries
 from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, transform_points
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,8 @@ class CellPort(Protocol):
 
     def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None: ...
 
+    # optional: plan_transfer(arms, body, target_variants, mating) -> (arm, chosen target), planning ahead
+
     def fasten(self, body: Body, to: Body) -> None: ...
 
     def release(self, arm: str) -> None: ...
@@ -106,6 +109,7 @@ class AssemblyRunner:
             self.bodies = {f"p{p}": Body(f"p{p}", [p], {p: np.eye(4)}) for p in sorted(meshes)}
         self.fixed: set[str] = set(state.get("fixed", []))
         self.results: list[dict[str, Any]] = list(state.get("results", []))
+        self._symmetry_cache: dict[tuple, list[np.ndarray]] = {}
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -137,17 +141,26 @@ class AssemblyRunner:
             pts.append(transform_points(body.offsets[p], samples))
         return np.concatenate(pts, axis=0)[: self.n_points]
 
+    def symmetries(self, body: Body) -> list[np.ndarray]:
+        """Rigid symmetries of the body in its frame (identity first); cached per body and membership."""
+        key = (body.id, tuple(body.parts))
+        if key not in self._symmetry_cache:
+            meshes = [self.meshes[p].copy().apply_transform(body.offsets[p]) for p in body.parts]
+            self._symmetry_cache[key] = mesh_symmetries(meshes, seed=self.seed)
+        return self._symmetry_cache[key]
+
     def body_size(self, body: Body) -> float:
         return float(sum(self.meshes[p].area for p in body.parts))
 
-    def choose_arm(self, body_pose: np.ndarray, target: np.ndarray) -> str:
-        """The arm on the side of the part (then of the target); one arm jobs use it for everything."""
+    def arm_preference(self, body: Body, body_pose: np.ndarray) -> list[str]:
+        """Arms in the order to try: the one on the part's side of the table first."""
         if len(self.arms) == 1:
-            return self.arms[0]
-        x = body_pose[0, 3] if abs(body_pose[0, 3]) > 0.05 else target[0, 3]
+            return list(self.arms)
+        centre = transform_points(body_pose, np.concatenate([self.meshes[p].vertices for p in body.parts])).mean(0)
         left = [a for a in self.arms if a.startswith("left")]
         right = [a for a in self.arms if a.startswith("right")]
-        return (left or self.arms)[0] if x < 0 else (right or self.arms)[0]
+        first, second = (left, right) if centre[0] < 0 else (right, left)
+        return first + second + [a for a in self.arms if a not in first + second]
 
     # -- targets --------------------------------------------------------------------------------------------------
     def targets_for(self, step: StepSpec, comps: list[Body], base: Body,
@@ -254,7 +267,15 @@ class AssemblyRunner:
             self._sane_target(c, targets[c.id], poses[base.id])
         for c in movers:
             self._check_cancel()
-            arm = self.choose_arm(poses[c.id], targets[c.id])
+            arms = self.arm_preference(c, poses[c.id])
+            # any symmetric equivalent of the target is the same result; the arm may take the one it can reach
+            variants = [targets[c.id] @ S for S in self.symmetries(c)]
+            # a port that can plan ahead picks the arm whose pick *and* place are feasible (grasps fix the hold)
+            plan_transfer = getattr(self.port, "plan_transfer", None)
+            if plan_transfer:
+                arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
+            else:
+                arm = arms[0]
             self.progress(k - 1, total, "pick", f"step {k}: {arm} picks {c.id}")
             self.port.pick(arm, c)
             self._check_cancel()

@@ -129,9 +129,11 @@ def simple_layout(vertices: Mapping[str, np.ndarray], rng: np.random.Generator,
             pts = transform_points(T, v)[:, :2]
             if np.any(pts.min(0) < lo_a) or np.any(pts.max(0) > hi_a):
                 continue
-            if any(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y)) < r + gap for x, y, r in keep_out):
-                continue
             cells = _footprint_cells(v, T, cell, 0)
+            if keep_out:
+                xy = cell * np.array(sorted(cells), float)
+                if any(np.min(np.hypot(xy[:, 0] - x, xy[:, 1] - y)) < r + gap for x, y, r in keep_out):
+                    continue
             grown = _footprint_cells(v, T, cell, int(np.ceil(gap / cell)))
             if grown & occupied:
                 continue

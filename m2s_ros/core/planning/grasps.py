@@ -33,7 +33,9 @@ class GraspSettings:
     table_clearance: float = 0.004  # m, tool point (closed fingertips) above the table
     stick_offsets: tuple[float, ...] = (0.0, 0.25, -0.25, 0.45, -0.45)  # fractions of the half length
     board_offsets: tuple[float, ...] = (0.0, 0.35, -0.35)
-    edge_tilts: tuple[float, ...] = (0.0, 0.6)  # rad: the edge approach turned about the edge (down, from above)
+    # rad: edge approaches also turned about the edge (from above at an angle: a flat board's edge that overhangs a
+    # support). Off by default: in this cell such grasps are out of reach (see the issue notes).
+    edge_tilts: tuple[float, ...] = (0.0,)
 
     @staticmethod
     def from_params(p: dict) -> "GraspSettings":

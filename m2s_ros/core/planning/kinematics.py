@@ -116,12 +116,15 @@ class ArmKinematics:
         qa = np.clip(np.asarray(q0, float), self.lower, self.upper)
         q = self.full_q(qa)
         damp = 1e-6
-        for _ in range(max_iter):
+        for it in range(max_iter):
             pin.forwardKinematics(m, d, q)
             oMt = pin.updateFramePlacement(m, d, self.tool_frame)
             err = pin.log6(oMt.actInv(T_target)).vector
-            if np.linalg.norm(err[:3]) < pos_tol and np.linalg.norm(err[3:]) < rot_tol:
+            pe = np.linalg.norm(err[:3])
+            if pe < pos_tol and np.linalg.norm(err[3:]) < rot_tol:
                 return q[self.arm_q_idx].copy()
+            if it == 40 and pe > 0.02:  # stuck far away (a joint limit or out of reach): give up on this seed
+                return None
             J = pin.computeFrameJacobian(m, d, q, self.tool_frame, pin.ReferenceFrame.LOCAL)[:, self.arm_v_idx]
             J = -pin.Jlog6(oMt.actInv(T_target).inverse()) @ J
             dq = -J.T @ np.linalg.solve(J @ J.T + damp * np.eye(6), err)

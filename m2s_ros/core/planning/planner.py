@@ -160,7 +160,7 @@ class MotionPlanner:
         self.preplace = float(params.get("preplace_distance", 0.08))
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
         self.ik_seeds = int(params.get("ik_seeds", 8))
-        self.max_grasp_attempts = int(params.get("max_grasp_attempts", 40))
+        self.max_grasp_attempts = int(params.get("max_grasp_attempts", 24))
         self.table = table_body(cell.table_size)
         self.stats = {"checks": 0, "check_s": 0.0}
 
@@ -228,8 +228,9 @@ class MotionPlanner:
         self.stats["check_s"] += checker.check_time
 
     # -- building blocks -------------------------------------------------------------------------------------------
-    def _ik(self, arm: str, T: np.ndarray, q_ref: np.ndarray, checker, seed: int = 0) -> np.ndarray:
-        res = self.kin[arm].ik(T, q_ref, n_seeds=self.ik_seeds, seed=seed, accept=lambda q: not checker.in_collision(q))
+    def _ik(self, arm: str, T: np.ndarray, q_ref: np.ndarray, checker, seed: int = 0, n_seeds: int | None = None) -> np.ndarray:
+        res = self.kin[arm].ik(T, q_ref, n_seeds=n_seeds or self.ik_seeds, seed=seed,
+                               accept=lambda q: not checker.in_collision(q))
         if res.q is None:
             raise _Fail("no_ik" if res.reason == "no_ik" else "goal_in_collision",
                         "no IK solution" if res.reason == "no_ik" else "every IK solution is in collision")
@@ -336,8 +337,9 @@ class MotionPlanner:
             if len(ranked) >= self.max_grasps:
                 break
             try:
-                q_pre = self._ik(arm, g.pre_grasp(self.grasp_settings.approach_distance), q_start, checker)
-                q_g = self._ik(arm, g.T_world_tool, q_pre, checker)
+                q_pre = self._ik(arm, g.pre_grasp(self.grasp_settings.approach_distance), q_start, checker,
+                                 n_seeds=min(self.ik_seeds, 4))
+                q_g = self._ik(arm, g.T_world_tool, q_pre, checker, n_seeds=min(self.ik_seeds, 4))
             except _Fail:
                 continue
             clearance = checker.min_distance(q_g, "body:") if hasattr(checker, "min_distance") else 0.05

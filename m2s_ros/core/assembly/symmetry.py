@@ -1,0 +1,64 @@
+"""Rigid symmetries of a part: the rotations that map its shape onto itself.
+
+A square leg placed upside down is the same leg in the same place; letting the placement pick any symmetric
+equivalent of a target gives the arm far more feasible holds. Hand-written: no library offers a shape's
+symmetry group; this tests the 24 axis-permuting rotations of its PCA frame (enough for boxes and cylinders).
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from m2s_ros.core.geometry import invert, pca_canonical_frame, transform_points
+
+
+def _axis_rotations() -> list[np.ndarray]:
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            for i, (j, s) in enumerate(zip(perm, signs)):
+                R[i, j] = s
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    # identity first
+    out.sort(key=lambda R: -np.trace(R))
+    return out
+
+
+AXIS_ROTATIONS = _axis_rotations()
+
+
+def symmetry_transforms(points: np.ndarray, tol: float = 0.02, spacing: float = 0.0) -> list[np.ndarray]:
+    """Transforms S (in the points' frame) with S(shape) == shape, identity first.
+
+    `tol` is relative to the shape's size: the largest nearest-neighbour gap allowed, as a share of its extent;
+    `spacing` (the sampling's point spacing) sets a floor so sparse samples of large parts still match.
+    """
+    pts = np.asarray(points, float)
+    T = pca_canonical_frame(pts)
+    canon = transform_points(invert(T), pts)
+    extent = float(np.ptp(canon, axis=0).max())
+    tree = cKDTree(canon)
+    out = []
+    for R in AXIS_ROTATIONS:
+        moved = canon @ R.T
+        d, _ = tree.query(moved)
+        if np.quantile(d, 0.98) <= max(tol * extent, 1.5 * spacing):
+            S = np.eye(4)
+            S[:3, :3] = R
+            out.append(T @ S @ invert(T))
+    return out
+
+
+def mesh_symmetries(meshes: list[trimesh.Trimesh], n: int = 2048, seed: int = 0, tol: float = 0.02) -> list[np.ndarray]:
+    """Symmetries of a body made of `meshes` (all in one frame)."""
+    mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+    pts, _ = trimesh.sample.sample_surface_even(mesh, n, seed=seed)
+    if len(pts) < n // 2:
+        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    spacing = float(np.sqrt(mesh.area / max(len(pts), 1)))
+    return symmetry_transforms(np.vstack([pts, mesh.vertices]), tol=tol, spacing=spacing)
