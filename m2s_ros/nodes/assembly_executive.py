@@ -43,6 +43,8 @@ class RosCellPort:
         self.held: dict[str, str] = {}
         self._plans: dict[str, tuple[str, dict, dict]] = {}  # body -> (arm, pick plan, place plan)
         self.mating: dict[str, list[str]] = {}  # body -> bodies it may touch at its target (the step's base)
+        self.expected: dict[str, np.ndarray] = {}  # where each body should be seen next
+        self.equivalence: list[list[int]] = []  # groups of identical parts (from the graph)
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
@@ -85,8 +87,35 @@ class RosCellPort:
             except JsonServiceError as e:
                 raise StepFailure("perception_failed", f"{e.code}: {e.message}") from e
             out = {p["id"]: pose_from_json(p["pose"]) for p in rep.get("parts", []) if p.get("pose")}
+            out = self._resolve_identities(out)
         self.poses.update(out)
+        self.expected.update(out)
         return out
+
+    def expect(self, body_id: str, T_world: np.ndarray) -> None:
+        self.expected[body_id] = T_world.copy()
+
+    def _resolve_identities(self, seen: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Perception cannot tell identical parts apart: keep each one's identity by where it is expected."""
+        from scipy.optimize import linear_sum_assignment
+
+        out = dict(seen)
+        for group in self.equivalence:
+            ids = [f"p{p}" for p in group if f"p{p}" in seen and f"p{p}" in self.expected
+                   and len(self.bodies.get(f"p{p}", Body("", [])).parts) == 1]
+            if len(ids) < 2:
+                continue
+            centre = {i: self._centroid(i, seen[i]) for i in ids}
+            expect = {i: self._centroid(i, self.expected[i]) for i in ids}
+            cost = np.array([[np.linalg.norm(centre[a] - expect[b]) for b in ids] for a in ids])
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows, cols):
+                out[ids[c]] = seen[ids[r]]
+        return out
+
+    def _centroid(self, body_id: str, T: np.ndarray) -> np.ndarray:
+        part = int(body_id[1:])
+        return T[:3, :3] @ self.prepared.item.meshes[part].centroid + T[:3, 3]
 
     def estimate(self, step_index: int, image: Path, clouds: dict[str, np.ndarray],
                  equivalence: list[list[str]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -334,6 +363,7 @@ class AssemblyExecutive(M2SNode):
             time.sleep(0.5)  # the labelled image is published right after the detection
             self._save_scene_image(record)
         graph = self._graph(prepared, record, resumed)
+        port.equivalence = [list(g) for g in graph.get("equivalence", [])]
         images = step_images_for_graph(graph, prepared.item, prepared.manual_dir, seed=job.layout_seed)
         meshes = {i: m for i, m in enumerate(prepared.item.meshes)}
         runner = AssemblyRunner(

@@ -281,11 +281,16 @@ class AssemblyRunner:
             self._check_cancel()
             self.progress(k - 1, total, "place", f"step {k}: {arm} places {c.id}")
             self.port.place(arm, c, targets[c.id])
-            now = self.port.locate([c, base])
-            if c.id not in now:
+            expect = getattr(self.port, "expect", None)
+            if expect:
+                expect(c.id, targets[c.id])  # where the placed part should now be seen (equivalent parts' identity)
+            now = self.port.locate(list(self.bodies.values()))
+            if c.id not in now or base.id not in now:
                 self.port.release(arm)
                 raise StepFailure("part_dropped", f"{c.id} was not seen after placing")
-            dp, da = pose_error(now[c.id], targets[c.id])
+            # a symmetric part seen in a symmetric pose is where it should be
+            dp, da = min((pose_error(now[c.id], targets[c.id] @ S) for S in self.symmetries(c)),
+                         key=lambda e: e[0] + 0.1 * e[1])
             if dp > self.tol_pos or da > self.tol_ang:
                 self.port.release(arm)
                 raise StepFailure("off_target", f"{c.id} ended {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
