@@ -13,10 +13,12 @@
           base_xyz: [-0.55, 0.0, 0.0]
           base_rpy: [0.0, 0.0, 0.0]       # faces +x, across the table
           home: [0.0, -0.6, -0.6, 0.0, 1.2, 0.0]
+          clear: [3.141592653589793, -0.6, -0.6, 0.0, 1.2, 0.0]  # turned away: out of the camera's view
         right_arm:
           base_xyz: [0.55, 0.0, 0.0]
           base_rpy: [0.0, 0.0, 3.141592653589793]
           home: [0.0, -0.6, -0.6, 0.0, 1.2, 0.0]
+          clear: [3.141592653589793, -0.6, -0.6, 0.0, 1.2, 0.0]
         tool_offset: 0.172                # tool point past the gripper base
       camera:
         width: 640

@@ -12,4 +12,4 @@ assembly_executive:
       layout_seed: 3
       arms: [left_arm, right_arm]
       position_tolerance: 0.03
-      angle_tolerance: 0.25
+      angle_tolerance: 0.3

@@ -11,3 +11,6 @@ assembly_executive:
       perception: oracle
       layout_seed: 3
       arms: [left_arm, right_arm]
+      # capture range of the self-aligning insertion (sim): closer than this, the part is pulled in and fastened
+      position_tolerance: 0.03
+      angle_tolerance: 0.3

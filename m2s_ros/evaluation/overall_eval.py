@@ -48,6 +48,7 @@ ROWS = {
                             "the paper's baseline: all poses from one drawing of the finished item"),
     "nearest-gt": RowSpec("nearest-gt", "nearest_part_next", "ground_truth", "order only (not in the paper)"),
 }
+DEFAULT_ROWS = ["ann-gt", "ann-ours", "gpt-gt", "gpt-ours", "nearest-ours"]
 
 
 # -- inputs ----------------------------------------------------------------------------------------------------------
@@ -130,16 +131,19 @@ def load_image(path: Path) -> np.ndarray:
 
 
 def model_estimator(est) -> Callable:
+    """The model as an object-centric estimator; `run.image_size` is the drawing size it was trained on."""
+
     def run(image, clouds, equiv):
         poses = est.estimate(image, clouds, equiv)
         return [p.T_cam_canon for p in poses], [p.T_mesh_canon for p in poses]
 
+    run.image_size = int(est.config.image_size)  # the pose data set draws at this size (docs/dataset.md)
     return run
 
 
 # -- one item, one row -----------------------------------------------------------------------------------------------
 def run_item(entry: dict, row: RowSpec, *, dataset: Path, recorded: Path, estimator, thresholds,
-             graphs: dict, image_size: int = 256, seed: int = 0) -> dict[str, Any]:
+             graphs: dict, seed: int = 0) -> dict[str, Any]:
     from m2s_ros.core.assembly.object_centric import Scene
     from m2s_ros.core.assembly.prepare import step_drawing
     from m2s_ros.core.furniture.item import load_item
@@ -151,6 +155,7 @@ def run_item(entry: dict, row: RowSpec, *, dataset: Path, recorded: Path, estima
                            "parts": item.parts_ct, "success": False, "steps_done": 0, "reason": "", "message": "",
                            "images": {"manual_crop": 0, "drawn": 0}, "plan_s": 0.0}
     gt = row.poses == "ground_truth"
+    image_size = getattr(estimator, "image_size", 128)
     if row.graph == "nearest_part_next":
         res["steps_total"] = item.parts_ct - 1
         image = None
@@ -240,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--items", type=int, default=None, help="at most N items (round-robin over categories)")
     ap.add_argument("--checkpoint", default=None, help="pose model checkpoint (default: the shipped model, else "
                                                        "the newest under runs/train/)")
-    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS), help="rows to run")
+    ap.add_argument("--rows", nargs="+", default=DEFAULT_ROWS, choices=list(ROWS),
+                    help=f"rows to run (default: the paper's {' '.join(DEFAULT_ROWS)}; nearest-gt is extra)")
     ap.add_argument("--dataset", default=None, help="IKEA-Manual folder (default ../shared/datasets/ikea_manual)")
     ap.add_argument("--recorded", default=None, help="recorded GPT-4o replies (default <dataset>/../manual2skill_gpt4o)")
     ap.add_argument("--chamfer", type=float, default=Thresholds.chamfer, help="too far above this Chamfer distance (m)")

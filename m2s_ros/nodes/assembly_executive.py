@@ -22,7 +22,7 @@ from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.runner import AssemblyRunner, Body, StepFailure
 from m2s_ros.core.cell_config import REPO_ROOT
-from m2s_ros.core.geometry import pose_from_json, pose_to_json, pose_to_pq
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, pose_to_pq
 from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, run_node
 
 # motion-planner failure codes -> the run report's reasons
@@ -45,6 +45,11 @@ class RosCellPort:
         self.mating: dict[str, list[str]] = {}  # body -> bodies it may touch at its target (the step's base)
         self.expected: dict[str, np.ndarray] = {}  # where each body should be seen next
         self.equivalence: list[list[int]] = []  # groups of identical parts (from the graph)
+        self.arm_of: dict[str, str] = {}  # body -> the arm that picked it
+        self.sim_ids: dict[str, str] = {}  # body -> the simulator's name for it (sim only)
+        self.sim_targets: dict[str, np.ndarray] = {}  # body -> its target in the sim part's mesh frame
+        self.fastened: list[list[str]] = []  # simulator part pairs fastened so far
+        self.clamped: dict[str, str] = {}  # base body -> its sim part clamped to the table
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
@@ -180,6 +185,7 @@ class RosCellPort:
         self._execute(arm, plan["approach"])
         self._gripper(arm, True)
         self.held[arm] = body.id
+        self.arm_of[body.id] = arm
         self._execute(arm, plan["lift"])
         self.node.object_in_tool[arm] = plan.get("object_in_tool")
 
@@ -202,14 +208,80 @@ class RosCellPort:
             self._execute(arm, plan["insert"])
         self.retreat[arm] = plan.get("retreat")
 
+    def _sim_id(self, body_id: str) -> str:
+        """The simulator's name for a body: identical parts may be told apart differently by perception."""
+        part = int(body_id[1:])
+        group = next((g for g in self.equivalence if part in g), [part])
+        truth = self.node.sim_part_poses(timeout=5.0)
+        if body_id not in self.poses or len(group) == 1:
+            return body_id
+        seen = self._centroid(body_id, self.poses[body_id])
+        cands = [f"p{q}" for q in group if f"p{q}" in truth]
+        return min(cands, key=lambda q: np.linalg.norm(
+            truth[q][:3, :3] @ self.prepared.item.meshes[int(q[1:])].centroid + truth[q][:3, 3] - seen))
+
+    def insertion_error(self, body: Body, targets: list[np.ndarray]) -> tuple[float, float]:
+        """How far the held part is from its target (nearest symmetric variant).
+
+        In simulation this is the simulator's own contact model deciding whether the insertion took (it reads the
+        held part's true pose, as physics would); on hardware the operator confirms the insertion, so it is 0.
+        """
+        if self.hardware:
+            self.node.wait_for_operator(f"insert {body.id} and confirm")
+            return 0.0, 0.0
+        from m2s_ros.core.assembly.alignment import pose_error
+
+        truth = self.node.sim_part_poses(timeout=5.0)
+        arm = self.arm_of.get(body.id)
+        sim_id = self.node.held_by_arm.get(arm) if arm else None
+        if sim_id is None or sim_id not in truth:
+            raise StepFailure("part_dropped", f"{arm} is not holding {body.id}")
+        self.sim_ids[body.id] = sim_id
+        # the held sim part may be another of the identical parts, whose mesh frame sits elsewhere on the same
+        # shape: compare the shapes' own (PCA) frames, which identical parts share
+        C_held = self._canon(int(sim_id[1:]))
+        held = truth[sim_id] @ C_held
+        mine = self._canon(int(body.id[1:]))
+        errors = [pose_error(held, Tt @ mine) for Tt in targets]
+        k = min(range(len(errors)), key=lambda i: errors[i][0] + 0.1 * errors[i][1])
+        self.sim_targets[body.id] = targets[k] @ mine @ invert(C_held)  # the same target, in the sim part's frame
+        return errors[k]
+
+    def _canon(self, part: int) -> np.ndarray:
+        from m2s_ros.core.geometry import pca_canonical_frame
+
+        return pca_canonical_frame(np.asarray(self.prepared.item.meshes[part].vertices))
+
+    def hold_base(self, base: Body, movers: list[Body]) -> None:
+        """Clamp the step's base to the table; release any mover that was clamped as an earlier base."""
+        if self.hardware:
+            return
+        for m in movers:
+            sim = self.clamped.pop(m.id, None)
+            if sim:
+                self._json("/sim/unfasten", {"part": sim, "to": "table"}, timeout=10.0)
+        if base.id not in self.clamped:
+            sim = self._sim_id(base.id)
+            try:
+                self._json("/sim/fasten", {"part": sim, "to": "table"}, timeout=10.0)
+            except JsonServiceError as e:
+                if "already" not in e.message:  # a resumed run finds its clamp still on
+                    raise StepFailure("fasten_failed", f"cannot clamp {base.id}: {e.message}") from e
+            self.clamped[base.id] = sim
+
     def fasten(self, body: Body, to: Body) -> None:
         if self.hardware:
-            self.node.wait_for_operator(f"fasten {body.id} to {to.id}")
-            return
+            return  # the operator fastened it when confirming the insertion
+        part = self.sim_ids.get(body.id) or self._sim_id(body.id)
+        other = self._sim_id(to.id)
         try:
-            self._json("/sim/fasten", {"part": body.id, "to": to.id}, timeout=10.0)
+            req = {"part": part, "to": other}
+            if body.id in self.sim_targets:  # self-aligning insertion: the joint pulls the part into its seat
+                req["pose"] = pose_to_json(self.sim_targets.pop(body.id))
+            self._json("/sim/fasten", req, timeout=10.0)
         except JsonServiceError as e:
             raise StepFailure("fasten_failed", e.message) from e
+        self.fastened.append([part, other])
 
     def release(self, arm: str) -> None:
         self._gripper(arm, False)
@@ -217,6 +289,25 @@ class RosCellPort:
         retreat = self.retreat.pop(arm, None)
         if retreat:
             self._execute(arm, retreat)
+        self.clear_view([arm])
+
+    def clear_view(self, arms: list[str]) -> None:
+        """Turn arms away from the table so the camera sees every part (perception only)."""
+        if self.job.perception == "oracle":
+            return
+        for arm in arms:
+            q_clear = self.node.cell.raw["arms"][arm].get("clear")
+            if not q_clear:
+                continue
+            try:
+                plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(q_clear)}, timeout=60.0)
+            except JsonServiceError as e:
+                if "already" in e.message or e.code == "trivial":
+                    continue
+                raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"{arm} cannot clear the view: {e.message}") from e
+            traj = plan.get("trajectory")
+            if traj and len(traj["points"]) > 1:
+                self._execute(arm, traj)
 
     def snapshot(self, path: Path) -> None:
         if not self.hardware:
@@ -237,6 +328,8 @@ class AssemblyExecutive(M2SNode):
         self._truth_event = threading.Event()
         self._labeled: Image | None = None
         self.object_in_tool: dict[str, Any] = {}
+        self.held_by_arm: dict[str, str] = {}
+        self._port: RosCellPort | None = None
 
         self.pub_status = self.json_publisher("/assembly/status", "progress", latched=True)
         self.pub_targets = self.create_publisher(PoseArray, "/assembly/target_poses", QOS_LATCHED)
@@ -256,6 +349,7 @@ class AssemblyExecutive(M2SNode):
 
     def _on_truth(self, msg: dict[str, Any]) -> None:
         self._truth = {p["id"]: pose_from_json(p["pose"]) for p in msg.get("parts", [])}
+        self.held_by_arm = {p["held_by"]: p["id"] for p in msg.get("parts", []) if p.get("held_by")}
         self._truth_event.set()
 
     def _on_labeled(self, msg: Image) -> None:
@@ -354,9 +448,13 @@ class AssemblyExecutive(M2SNode):
         record, resumed = self._record_for(job)
         record.event("assemble", job=job.name, resumed=resumed, source=job.source)
         port = RosCellPort(self, prepared, record)
+        self._port = port
         if not port.hardware:
             self._sync_sim(prepared, record, resumed)
+        if resumed and record.path("world.json").exists():
+            port.fastened = json.loads(record.path("world.json").read_text()).get("fastened", [])
         if job.perception != "oracle":
+            port.clear_view(list(job.arms))
             self.status("perceive", "capturing the table")
             port.locate([Body(f"p{i}", [i], {i: np.eye(4)}) for i in range(prepared.item.parts_ct)]
                         if not resumed else [])
@@ -447,12 +545,7 @@ class AssemblyExecutive(M2SNode):
         if self.param("cell_backend", "sim") != "sim":
             return
         truth = self.sim_part_poses(timeout=3.0)
-        state = record.load_state()
-        fastened = []
-        for b in state.get("bodies", []):
-            for p in b["parts"]:
-                if f"p{p}" != b["id"]:
-                    fastened.append([f"p{p}", b["id"]])
+        fastened = self._port.fastened if self._port else []
         record.path("world.json").write_text(json.dumps(
             {"poses": {k: pose_to_json(v) for k, v in truth.items()}, "fastened": fastened}, indent=1))
 

@@ -293,7 +293,8 @@ class CellSimNode(M2SNode):
     def _srv_fasten(self, req: dict[str, Any]) -> dict[str, Any]:
         with self.lock:
             try:
-                self.world.fasten(req["part"], req["to"])
+                target = pose_from_json(req["pose"]) if req.get("pose") else None
+                self.world.fasten(req["part"], req["to"], target)
                 pose = self.world.part_pose(req["part"])
             except (KeyError, ValueError) as e:
                 raise JsonServiceError("bad_request", str(e).strip("'\"")) from e

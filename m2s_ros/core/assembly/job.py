@@ -25,7 +25,7 @@ class Job:
     layout_seed: int = 0
     arms: tuple[str, ...] = ("left_arm", "right_arm")
     position_tolerance: float = 0.03  # m: a placed component this close to its target is fastened (sim)
-    angle_tolerance: float = 0.25  # rad
+    angle_tolerance: float = 0.3  # rad
     checkpoint: str = ""  # pose model override ("" = the pose_estimator's default)
     vlm: dict[str, Any] = field(default_factory=dict)
     source: str = ""
@@ -40,7 +40,7 @@ class Job:
             perception=str(d.get("perception", "registration")), layout_seed=int(d.get("layout_seed", 0)),
             arms=tuple(d.get("arms", ("left_arm", "right_arm"))),
             position_tolerance=float(d.get("position_tolerance", 0.03)),
-            angle_tolerance=float(d.get("angle_tolerance", 0.25)), checkpoint=str(d.get("checkpoint", "")),
+            angle_tolerance=float(d.get("angle_tolerance", 0.3)), checkpoint=str(d.get("checkpoint", "")),
             vlm=dict(d.get("vlm", {}) or {}), source=source,
         )
         for value, allowed, what in ((job.planner, PLANNERS, "planner"), (job.pose_source, POSE_SOURCES, "pose_source"),

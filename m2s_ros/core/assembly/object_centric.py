@@ -256,8 +256,15 @@ class Scene:
         return invert(self.T_world_body(comp)) @ self.pose[p]
 
     def cloud(self, comp: tuple[int, ...]) -> np.ndarray:
-        """Surface points of the component in its body frame."""
-        return np.concatenate([transform_points(self.T_body_part(comp, p), self.points[p]) for p in comp])
+        """Surface points of the component in its body frame, area-proportional over its parts (as the pose
+        dataset samples a component), `n_points` in all."""
+        if len(comp) == 1:
+            return transform_points(self.T_body_part(comp, comp[0]), self.points[comp[0]])
+        tot = sum(self.area[p] for p in comp)
+        n = len(self.points[comp[0]])
+        return np.concatenate([transform_points(self.T_body_part(comp, p),
+                                                self.points[p][:max(3, int(round(n * self.area[p] / tot)))])
+                               for p in comp])
 
     def body(self, comp: tuple[int, ...]) -> MeshBody:
         meshes = []

@@ -165,26 +165,46 @@ class AssemblyRunner:
     # -- targets --------------------------------------------------------------------------------------------------
     def targets_for(self, step: StepSpec, comps: list[Body], base: Body,
                     poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """World targets of the step's components. A symmetric base (a square seat seen upside down is the same
+        seat) is ambiguous: its symmetric variant that keeps the result above the table is taken."""
         if self.pose_source == "ground_truth":
-            # the assembled item has every part's mesh frame in one place: the base's member frame fixes it
-            pb = base.parts[0]
-            T_world_item = poses[base.id] @ base.offsets[pb]
-            return {c.id: (poses[c.id] if c.id == base.id else T_world_item @ invert(c.offsets[c.parts[0]]))
-                    for c in comps}
-        image = self.manual_images.get(step.step_id)
-        if image is None:
-            raise StepFailure("no_manual_image", f"step {step.index} has no manual image")
-        clouds = {c.id: self.body_cloud(c) for c in comps}
-        equiv = self._component_equivalence(comps)
-        est = self.port.estimate(step.index, image, clouds, equiv)
-        missing = [c.id for c in comps if c.id not in est]
-        if missing:
-            raise StepFailure("estimate_failed", f"no pose for {missing}")
-        estimates = [ComponentEstimate(c.id, poses[c.id], est[c.id][1], est[c.id][0]) for c in comps]
-        try:
-            return world_targets(estimates, base.id)
-        except ValueError as e:
-            raise StepFailure("estimate_invalid", str(e)) from e
+            estimates = None
+        else:
+            image = self.manual_images.get(step.step_id)
+            if image is None:
+                raise StepFailure("no_manual_image", f"step {step.index} has no manual image")
+            clouds = {c.id: self.body_cloud(c) for c in comps}
+            est = self.port.estimate(step.index, image, clouds, self._component_equivalence(comps))
+            missing = [c.id for c in comps if c.id not in est]
+            if missing:
+                raise StepFailure("estimate_failed", f"no pose for {missing}")
+            estimates = est
+        best, best_depth = None, -np.inf
+        for S in self.symmetries(base):
+            T_base = poses[base.id] @ S
+            if estimates is None:
+                # the assembled item has every part's mesh frame in one place: the base's member frame fixes it
+                T_world_item = T_base @ base.offsets[base.parts[0]]
+                targets = {c.id: T_world_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
+            else:
+                comps_est = [ComponentEstimate(c.id, T_base if c.id == base.id else poses[c.id], estimates[c.id][1],
+                                               estimates[c.id][0]) for c in comps]
+                try:
+                    targets = world_targets(comps_est, base.id)
+                except ValueError as e:
+                    raise StepFailure("estimate_invalid", str(e)) from e
+            targets[base.id] = poses[base.id]
+            lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
+            if lowest > best_depth + 1e-6:
+                best, best_depth = targets, lowest
+            if lowest >= -0.005:
+                break
+        return best
+
+    def _lowest_point(self, body: Body, T_world_body: np.ndarray) -> float:
+        verts = np.concatenate([transform_points(T_world_body @ body.offsets[p], self.meshes[p].vertices)
+                                for p in body.parts])
+        return float(verts[:, 2].min())
 
     def _component_equivalence(self, comps: list[Body]) -> list[list[str]]:
         groups = {tuple(g) for g in self.graph.get("equivalence", []) if len(g) > 1}
@@ -196,9 +216,9 @@ class AssemblyRunner:
         return [ids for ids in buckets.values() if len(ids) > 1]
 
     def _sane_target(self, body: Body, target: np.ndarray, base_pose: np.ndarray) -> None:
-        pts = transform_points(target, np.concatenate([self.meshes[p].vertices for p in body.parts]))
-        if pts[:, 2].min() < -0.02:
-            raise StepFailure("estimate_too_far", f"{body.id}'s target would be {-pts[:, 2].min():.3f} m inside the table")
+        lowest = self._lowest_point(body, target)
+        if lowest < -0.02:
+            raise StepFailure("estimate_too_far", f"{body.id}'s target would be {-lowest:.3f} m inside the table")
         if np.linalg.norm(target[:3, 3] - base_pose[:3, 3]) > 3.0:
             raise StepFailure("estimate_too_far", f"{body.id}'s target is {np.linalg.norm(target[:3, 3]):.2f} m away")
 
@@ -263,6 +283,9 @@ class AssemblyRunner:
         self.record.event("targets", step=k, base=base.id,
                           targets={cid: pose_to_json(T) for cid, T in targets.items()})
         movers = [c for c in comps if c.id != base.id]
+        hold = getattr(self.port, "hold_base", None)
+        if hold:
+            hold(base, movers)  # the base stays put while parts are pushed into it (a clamp; in sim a joint)
         for c in movers:
             self._sane_target(c, targets[c.id], poses[base.id])
         for c in movers:
@@ -281,22 +304,40 @@ class AssemblyRunner:
             self._check_cancel()
             self.progress(k - 1, total, "place", f"step {k}: {arm} places {c.id}")
             self.port.place(arm, c, targets[c.id])
+            # the insertion: a port that knows where the held part really is (the simulator's contact model, or an
+            # operator on hardware) says whether it is in tolerance; fastening happens only then
+            check = getattr(self.port, "insertion_error", None)
+            if check:
+                dp, da = check(c, [targets[c.id] @ S for S in self.symmetries(c)])
+                if dp > self.tol_pos or da > self.tol_ang:
+                    self.port.release(arm)
+                    raise StepFailure("off_target", f"{c.id} is {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg "
+                                      f"from its target; not fastened")
+                self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
+                self.port.fasten(c, base)
+                self.port.release(arm)
             expect = getattr(self.port, "expect", None)
             if expect:
-                expect(c.id, targets[c.id])  # where the placed part should now be seen (equivalent parts' identity)
+                expect(c.id, targets[c.id])  # where the placed part should be seen (identity of identical parts)
+            self.progress(k - 1, total, "verify", f"step {k}: checking where {c.id} ended")
             now = self.port.locate(list(self.bodies.values()))
             if c.id not in now or base.id not in now:
-                self.port.release(arm)
+                if not check:
+                    self.port.release(arm)
                 raise StepFailure("part_dropped", f"{c.id} was not seen after placing")
             # a symmetric part seen in a symmetric pose is where it should be
             dp, da = min((pose_error(now[c.id], targets[c.id] @ S) for S in self.symmetries(c)),
                          key=lambda e: e[0] + 0.1 * e[1])
-            if dp > self.tol_pos or da > self.tol_ang:
+            tol_scale = 2.0 if check else 1.0  # after fastening this is verification (perception noise allowed)
+            if dp > tol_scale * self.tol_pos or da > tol_scale * self.tol_ang:
+                if not check:
+                    self.port.release(arm)
+                raise StepFailure("off_target" if not check else "verify_failed",
+                                  f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
+            if not check:
+                self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
+                self.port.fasten(c, base)
                 self.port.release(arm)
-                raise StepFailure("off_target", f"{c.id} ended {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
-            self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
-            self.port.fasten(c, base)
-            self.port.release(arm)
             # the new body keeps the base's frame; members keep where they really are relative to it
             T_base_c = invert(now[base.id]) @ now[c.id]
             for p in c.parts:

@@ -391,9 +391,10 @@ class CellWorld:
             pos, quat = p.getLinkState(uid, link, computeForwardKinematics=True, physicsClientId=self.client)[:2]
         return make_pose(pos, quat)
 
-    def _fixed(self, parent: int, parent_link: int, child: int) -> int:
-        """Fixed constraint holding `child` where it is now relative to (parent, link); parent -1 = world."""
-        T_child = self._com_pose(child)
+    def _fixed(self, parent: int, parent_link: int, child: int, T_child_com: np.ndarray | None = None) -> int:
+        """Fixed constraint holding `child` where it is now (or at `T_child_com`) relative to (parent, link);
+        parent -1 = world."""
+        T_child = self._com_pose(child) if T_child_com is None else T_child_com
         if parent < 0:  # PyBullet's form for "body to world": the body is the parent, the world the child
             pos, quat = pose_to_pq(T_child)
             cid = p.createConstraint(child, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos.tolist(),
@@ -423,9 +424,12 @@ class CellWorld:
                 p.setCollisionFilterPair(self.parts[x].uid, self.parts[y].uid, -1, -1, int(enable),
                                          physicsClientId=self.client)
 
-    def fasten(self, part: str, to: str) -> None:
+    def fasten(self, part: str, to: str, T_world_mesh: np.ndarray | None = None) -> None:
         """Join `part` to part `to` (or to "world"/"table") where it is now, by a fixed constraint. A part may be
-        fastened to several others; joining two parts already joined (directly or through others) is refused."""
+        fastened to several others; joining two parts already joined (directly or through others) is refused.
+
+        With `T_world_mesh` the joint holds the part there instead: a self-aligning insertion (a chamfered dowel
+        pulls a part that is close into its seat); the caller decides what is close enough."""
         pa = self._part(part)
         if to in ("world", "table"):
             to = "world"
@@ -440,7 +444,10 @@ class CellWorld:
                 raise ValueError(f"{part!r} and {to!r} are already joined")
             # parts joined rigidly touch or overlap a little: contacts inside a subassembly would fight the joint
             self._collide_groups(self.fastened_group(part), self.fastened_group(to), False)
-        pa.joints[to] = self._fixed(parent, -1, pa.uid)
+        T_com = None
+        if T_world_mesh is not None:
+            T_com = np.asarray(T_world_mesh, float) @ invert(self.part_pose(part)) @ self._com_pose(pa.uid)
+        pa.joints[to] = self._fixed(parent, -1, pa.uid, T_com)
 
     def unfasten(self, part: str, to: str | None = None) -> None:
         """Undo `fasten(part, to)`; without `to`, every fastening made with `part` as the first argument."""
