@@ -20,7 +20,7 @@ from std_srvs.srv import SetBool, Trigger
 from m2s_ros.core.assembly.job import Job
 from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_for_graph
 from m2s_ros.core.assembly.run_record import RunRecord
-from m2s_ros.core.assembly.runner import AssemblyRunner, Body, StepFailure
+from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure
 from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, pose_to_pq
 from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, run_node
@@ -63,6 +63,8 @@ class RosCellPort:
         try:
             self._json(f"/{arm}/execute", {"trajectory": trajectory}, timeout=120.0)
         except JsonServiceError as e:
+            if self.node.cancel_requested():
+                raise Cancelled() from e
             raise StepFailure("execution_failed", f"{arm}: {e.code}: {e.message}") from e
 
     def _gripper(self, arm: str, close: bool) -> None:
@@ -291,6 +293,20 @@ class RosCellPort:
             self._execute(arm, retreat)
         self.clear_view([arm])
 
+    def recover_arms(self, arms: list[str]) -> None:
+        """Start of a run (fresh or resumed after a crash): open the grippers and bring the arms home."""
+        for arm in arms:
+            try:
+                self._gripper(arm, False)
+                home = self.node.cell.arms[arm].home if self.job.perception == "oracle" else \
+                    self.node.cell.raw["arms"][arm].get("clear", self.node.cell.arms[arm].home)
+                plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(home)}, timeout=60.0)
+                traj = plan.get("trajectory")
+                if traj and len(traj["points"]) > 1:
+                    self._execute(arm, traj)
+            except (JsonServiceError, StepFailure) as e:
+                self.record.event("recover_arm_failed", arm=arm, reason=str(e))
+
     def clear_view(self, arms: list[str]) -> None:
         """Turn arms away from the table so the camera sees every part (perception only)."""
         if self.job.perception == "oracle":
@@ -382,6 +398,9 @@ class AssemblyExecutive(M2SNode):
             msg.poses.append(pose)
         self.pub_targets.publish(msg)
 
+    def cancel_requested(self) -> bool:
+        return self._cancel.is_set()
+
     def wait_for_operator(self, what: str, timeout: float = 600.0) -> None:
         self._confirm.clear()
         self.status("confirm", f"operator: {what}, then call /assembly/confirm")
@@ -453,6 +472,7 @@ class AssemblyExecutive(M2SNode):
             self._sync_sim(prepared, record, resumed)
         if resumed and record.path("world.json").exists():
             port.fastened = json.loads(record.path("world.json").read_text()).get("fastened", [])
+        port.recover_arms(list(job.arms))
         if job.perception != "oracle":
             port.clear_view(list(job.arms))
             self.status("perceive", "capturing the table")

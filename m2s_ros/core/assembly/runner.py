@@ -346,4 +346,5 @@ class AssemblyRunner:
             del self.bodies[c.id]
         self.fixed.add(base.id)
         self.done.append(step.step_id)
+        self._save()  # fastened is final: saved before anyone hears of it, so a crash now never redoes it
         self.progress(k, total, "verified", f"step {k} of {total} done")

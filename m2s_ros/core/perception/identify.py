@@ -288,6 +288,7 @@ class Identifier:
     def _identify(self, candidates: list[Candidate], shape: tuple[int, int], obs: Observation
                   ) -> tuple[list[Detection], list[UnknownObject]]:
         p = self.params
+        candidates = list(candidates)  # pieces of split clusters are appended
         remaining = {c.index: 0 for c in self.classes}
         for b in self.bodies:
             remaining[b.shape_class] += 1
@@ -345,20 +346,42 @@ class Identifier:
             if best is None:
                 break
             _, ci, k, h = best
-            c = by_index[ci]
-            idx = np.flatnonzero(active[ci])
-            pts = c.points[idx]
-            q = transform_points(invert(h.T_world_canon), pts)
-            dist = _surface_distance(self.classes[k], q)
-            explained = idx[dist < p.inlier_m]
-            consumed = idx[dist < p.remove_m]
-            dets.append(Detection(k, ci, h, c.pix[explained]))
-            active[ci][consumed] = False
+            cm_k = self.classes[k]
+            # the part's points in every cluster: a part cut in two by a nearer one (a lying leg behind a standing
+            # one) is two clusters, and its far piece must not stay behind as an unknown object
+            lo, hi = _world_bounds(cm_k, h.T_world_canon, p.remove_m)
+            pix: list[np.ndarray] = []
+            touched: list[int] = []
+            for c in candidates:
+                idx = np.flatnonzero(active[c.index])
+                if not len(idx):
+                    continue
+                pts = c.points[idx]
+                if c.index != ci and (np.any(pts.min(0) > hi) or np.any(pts.max(0) < lo)):
+                    continue
+                dist = _surface_distance(cm_k, transform_points(invert(h.T_world_canon), pts))
+                consumed = idx[dist < p.remove_m]
+                if c.index != ci and len(consumed) < 10:
+                    continue
+                pix.append(c.pix[idx[dist < p.inlier_m]])
+                active[c.index][consumed] = False
+                touched.append(c.index)
+            dets.append(Detection(k, ci, h, np.concatenate(pix)))
             remaining[k] -= 1
-            for cache in (coarse, fine):
-                for key in [kk for kk in cache if kk[0] == ci]:
-                    del cache[key]
-            global_done.discard(ci)
+            for t in touched:
+                # what is left of a cluster falls apart into its connected pieces (two legs standing on a seat
+                # once the seat is taken): each piece is registered on its own
+                pieces = self._split(by_index[t], active[t], shape, len(by_index))
+                if pieces:
+                    active[t][:] = False
+                    for piece in pieces:
+                        candidates.append(piece)
+                        by_index[piece.index] = piece
+                        active[piece.index] = np.ones(len(piece.points), bool)
+                for cache in (coarse, fine):
+                    for key in [kk for kk in cache if kk[0] == t]:
+                        del cache[key]
+                global_done.discard(t)
         unknown: list[UnknownObject] = []
         for c in candidates:
             if c.index in floating:
@@ -373,6 +396,17 @@ class Identifier:
                 if np.max(part.extent()) >= p.min_unknown_extent_m:
                     unknown.append(UnknownObject(c.index, part.points, part.pix))
         return dets, unknown
+
+    def _split(self, c: Candidate, mask: np.ndarray, shape: tuple[int, int], first_index: int) -> list[Candidate]:
+        """The active points of a cluster as new candidates when they form several pieces (else [])"""
+        if mask.sum() < self.params.min_inliers:
+            return []
+        pieces = cluster(SceneCloud(c.points[mask], c.pix[mask], shape), self.segment_params)
+        if len(pieces) < 2:
+            return []
+        for n, piece in enumerate(pieces):
+            piece.index = first_index + n
+        return pieces
 
     def _coarse_register(self, cm: ClassModel, pts: np.ndarray, obs: Observation) -> list[Hypothesis]:
         """Coarse poses of class `cm` in these scene points, best first (PCA axis assignments, FPFH + RANSAC)."""
@@ -395,13 +429,27 @@ class Identifier:
             for R in CUBE_ROTATIONS:
                 i, j = np.nonzero(R)  # canonical axis j lies along scene axis i
                 if np.all(e_s[i] <= 1.15 * e_m[j] + 0.015):
-                    T0 = T_ws @ _rot4(R)
-                    if frame is _horizontal_frame:
-                        # resting on the table: centre half the vertical extent up, xy at the cluster's box centre
-                        # (a centroid of the visible side would start ICP on the wrong face)
-                        T0[:2, 3] = T_ws[:2, :2] @ ((local.max(0) + local.min(0))[:2] / 2) + T_ws[:2, 3]
-                        T0[2, 3] = e_m[j[i == 2][0]] / 2
-                    scored.append(self._coarse(cm, coarse, T0, obs))
+                    if frame is not _horizontal_frame:
+                        scored.append(self._coarse(cm, coarse, T_ws @ _rot4(R), obs))
+                        continue
+                    # resting on the table: centre half the vertical extent up, xy at the cluster's box centre
+                    # (a centroid of the visible side would start ICP on the wrong face); where the model is
+                    # longer than the cluster (an end hidden behind a nearer part), also flush with either end
+                    # of it: render-and-compare tells which end is hidden and which would show empty table
+                    offsets = []
+                    for ax in (0, 1):
+                        m_len = e_m[j[i == ax][0]]
+                        mid = (local.max(0)[ax] + local.min(0)[ax]) / 2
+                        offs = [mid]
+                        if m_len > e_s[ax] + 0.02:
+                            offs += [local.min(0)[ax] + m_len / 2, local.max(0)[ax] - m_len / 2]
+                        offsets.append(offs)
+                    for ox in offsets[0]:
+                        for oy in offsets[1]:
+                            T0 = T_ws @ _rot4(R)
+                            T0[:2, 3] = T_ws[:2, :2] @ np.array([ox, oy]) + T_ws[:2, 3]
+                            T0[2, 3] = e_m[j[i == 2][0]] / 2
+                            scored.append(self._coarse(cm, coarse, T0, obs))
             best_ratio = max((s.n_inliers / len(cp) for s in scored if s.violation_frac <= p.max_violation),
                              default=0.0)
             if best_ratio >= 0.9:
@@ -600,6 +648,14 @@ def _top_patches(points: np.ndarray, voxel: float, band_m: float = 0.006, min_po
             T[:3, 3] = [cx, cy, zc]
             out.append((T, float(max(w, h)), float(min(w, h))))
     return out
+
+
+def _world_bounds(cm: ClassModel, T_world_canon: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned world box of the posed model, grown by `margin`."""
+    e = cm.rep.canon_points.min(0), cm.rep.canon_points.max(0)
+    corners = np.array([[e[i][0], e[j][1], e[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    w = transform_points(T_world_canon, corners)
+    return w.min(0) - margin, w.max(0) + margin
 
 
 def _surface_distance(cm: ClassModel, q: np.ndarray) -> np.ndarray:
