@@ -136,8 +136,7 @@ def after_step_1(cell, item_dir, tmp_path_factory):
 def test_subassembly_and_lying_legs_are_all_found(cell, item_dir, after_step_1) -> None:
     depth, K = after_step_1
     bodies = [_subassembly(item_dir), _single(item_dir, 3), _single(item_dir, 4)]
-    # the subassembly body is the seat in its own mesh frame; the sim's legs p1, p3 stand in it
-    sub_truth = (AFTER_STEP_1["p0"], _subassembly(item_dir))
+    sub_truth = (_subassembly_truth(item_dir), _subassembly(item_dir))
     truth = {"sub": sub_truth, **{k: (AFTER_STEP_1[k], _single(item_dir, int(k[1:]))) for k in ("p2", "p4")}}
     t0 = time.perf_counter()
     _ident, result = _detect(cell, bodies, depth, K)
@@ -147,15 +146,34 @@ def test_subassembly_and_lying_legs_are_all_found(cell, item_dir, after_step_1) 
     assert time.perf_counter() - t0 < MAX_SECONDS + 3.0  # models included
 
 
-def test_subassembly_body_matches_the_simulated_parts(item_dir) -> None:
-    """The executive's subassembly is where the sim's fastened parts are (so the scene above is consistent)."""
+def _subassembly_truth(item_dir) -> np.ndarray:
+    """T_world_body of the executive's subassembly body as the sim shows it.
+
+    The executive's offsets put the two legs in the seat's corners (+x, -y) and (+x, +y), the simulator has them at
+    (-x, +y) and (+x, +y): the same rigid shape (the square seat turned 90 degrees about its vertical axis), so the
+    body is seen at the sim seat's pose times that turn. Checked here: the posed body covers the sim's parts.
+    """
     from scipy.spatial import cKDTree
 
     models, _r, _f = build_models([_subassembly(item_dir)] + [_single(item_dir, k) for k in (0, 1, 3)])
-    sub = transform_points(AFTER_STEP_1["p0"], models[0].points)
     sim = np.concatenate([transform_points(AFTER_STEP_1[f"p{k}"], m.points) for k, m in zip((0, 1, 3), models[1:])])
-    d, _ = cKDTree(sim).query(sub)
-    assert np.percentile(d, 95) < 0.006
+    tree = cKDTree(sim)
+    best = None
+    for quarter in range(4):
+        a = quarter * np.pi / 2
+        G = np.eye(4)
+        G[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]  # about the seat mesh frame's z axis (its centre)
+        T = AFTER_STEP_1["p0"] @ G
+        d, _ = tree.query(transform_points(T, models[0].points))
+        if best is None or np.percentile(d, 95) < best[0]:
+            best = (float(np.percentile(d, 95)), T)
+    assert best[0] < 0.006, f"the executive's subassembly is not the sim's ({best[0] * 1e3:.1f} mm)"
+    return best[1]
+
+
+def test_subassembly_body_matches_the_simulated_parts(item_dir) -> None:
+    T = _subassembly_truth(item_dir)
+    assert not np.allclose(T, AFTER_STEP_1["p0"])  # the 90 degree turn described above
 
 
 def test_all_single_bodies_in_the_assembled_scene(cell, item_dir, after_step_1) -> None:

@@ -129,8 +129,6 @@ class RosCellPort:
         req = {"image": {"path": str(image)}, "frame": f"manual_step_{step_index}",
                "components": [{"id": cid, "points": np.asarray(pts, float).round(5).tolist()}
                               for cid, pts in clouds.items()], "equivalence": equivalence}
-        if self.job.checkpoint:
-            req["checkpoint"] = self.job.checkpoint
         try:
             rep = self._json("/pose_estimator/estimate", req, timeout=60.0)
         except JsonServiceError as e:
@@ -462,7 +460,7 @@ class AssemblyExecutive(M2SNode):
 
     def assemble(self) -> dict[str, Any]:
         t0 = time.monotonic()
-        job = Job.load(self.job_ref)
+        job = Job.load(str(self.param("job", self.job_ref)))  # re-read: `m2s param set` may change the job
         prepared = prepare_job(job, self.cell)
         record, resumed = self._record_for(job)
         record.event("assemble", job=job.name, resumed=resumed, source=job.source)
@@ -527,6 +525,9 @@ class AssemblyExecutive(M2SNode):
             return json.loads(path.read_text())
         self.status("plan", f"assembly graph from {prepared.job.planner}")
         req: dict[str, Any] = {"item": str(prepared.item_dir), "backend": prepared.job.planner}
+        for key in ("model", "base_url", "max_attempts", "samples"):  # an OpenAI-compatible VLM, when configured
+            if key in prepared.job.vlm:
+                req[key] = prepared.job.vlm[key]
         scene = record.path("scene_labeled.png")
         if scene.exists():
             req["scene_image"] = str(scene)

@@ -10,7 +10,7 @@ import yaml
 from m2s_ros.core.cell_config import REPO_ROOT
 
 PLANNERS = ("annotated", "recorded", "openai")
-POSE_SOURCES = ("model", "ground_truth", "mean_max")
+POSE_SOURCES = ("model", "ground_truth")
 PERCEPTION = ("registration", "oracle")
 
 
@@ -26,7 +26,6 @@ class Job:
     arms: tuple[str, ...] = ("left_arm", "right_arm")
     position_tolerance: float = 0.03  # m: a placed component this close to its target is fastened (sim)
     angle_tolerance: float = 0.3  # rad
-    checkpoint: str = ""  # pose model override ("" = the pose_estimator's default)
     vlm: dict[str, Any] = field(default_factory=dict)
     source: str = ""
 
@@ -40,7 +39,7 @@ class Job:
             perception=str(d.get("perception", "registration")), layout_seed=int(d.get("layout_seed", 0)),
             arms=tuple(d.get("arms", ("left_arm", "right_arm"))),
             position_tolerance=float(d.get("position_tolerance", 0.03)),
-            angle_tolerance=float(d.get("angle_tolerance", 0.3)), checkpoint=str(d.get("checkpoint", "")),
+            angle_tolerance=float(d.get("angle_tolerance", 0.3)),
             vlm=dict(d.get("vlm", {}) or {}), source=source,
         )
         for value, allowed, what in ((job.planner, PLANNERS, "planner"), (job.pose_source, POSE_SOURCES, "pose_source"),

@@ -34,6 +34,7 @@ def save_checkpoint(path: str | Path, model: PoseNet, train_config: dict[str, An
     os.close(fd)
     try:
         torch.save(ckpt, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a shipped model must be readable by all
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -82,6 +82,8 @@ class ClassModel:
     proj_points: np.ndarray  # canonical points used for projection
     proj_points_coarse: np.ndarray
     max_extent: float
+    # axis assignments of the canonical frame that differ modulo the shape's symmetry (a square stick: 3 of 24)
+    rotations: list[np.ndarray] = field(default_factory=lambda: list(CUBE_ROTATIONS))
 
 
 @dataclass
@@ -226,7 +228,16 @@ def build_class_model(index: int, rep: BodyModel, params: IdentifyParams) -> Cla
     if len(proj) > 40000:
         proj = proj[rng.choice(len(proj), 40000, replace=False)]
     return ClassModel(index, rep, cKDTree(rep.canon_points), fine, coarse, _fpfh(coarse, params.voxel_coarse_m),
-                      proj, proj_c, float(np.max(rep.extents)))
+                      proj, proj_c, float(np.max(rep.extents)), _distinct_rotations(rep.symmetry.rotations))
+
+
+def _distinct_rotations(symmetries: list[np.ndarray]) -> list[np.ndarray]:
+    """CUBE_ROTATIONS up to the shape's symmetries: R and R @ S pose the model the same way."""
+    out: list[np.ndarray] = []
+    for R in CUBE_ROTATIONS:
+        if not any(np.allclose(R, K @ S, atol=1e-3) for K in out for S in symmetries):
+            out.append(R)
+    return out
 
 
 
@@ -316,12 +327,19 @@ class Identifier:
                 want_global = p.global_registration == "always" or (p.global_registration == "auto" and ratio < 0.8)
                 if want_global and c.index not in global_done:
                     global_done.add(c.index)
-                    scene_f = self._scene_features(c.points[m], obs)
-                    patches = _top_patches(np.asarray(scene_f[0].points), p.voxel_coarse_m)
+                    cloud = self._scene_cloud(c.points[m], obs)
+                    patches = _top_patches(np.asarray(cloud.points), p.voxel_coarse_m)
                     for cm in live:
-                        hs = (coarse[(c.index, cm.index)] + self._patch_hyps(cm, scene_f[0], patches, obs)
-                              + self._global_hyps(cm, scene_f, obs))
+                        hs = coarse[(c.index, cm.index)] + self._patch_hyps(cm, cloud, patches, obs)
                         coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
+                    # feature matching (the slowest step) only where no top face gives a pose that the image
+                    # confirms; once that part is taken, what is left of the cluster gets its own chance
+                    if p.global_registration == "always" or not any(
+                            self._convincing(h) for cm in live for h in coarse[(c.index, cm.index)][:2]):
+                        scene_f = (cloud, _fpfh(cloud, p.voxel_coarse_m))
+                        for cm in live:
+                            hs = coarse[(c.index, cm.index)] + self._global_hyps(cm, scene_f, obs)
+                            coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                 # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
                 ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
                                 key=lambda cm: -coarse[(c.index, cm.index)][0].score)
@@ -418,31 +436,40 @@ class Identifier:
         # a cluster fits in a model of its size, or contains it (touching parts); far smaller: not this class
         if np.linalg.norm(cp.max(0) - cp.min(0)) < 0.25 * cm.max_extent:
             return []
+        # ... nor far lower than the model lies in any pose (its top would show above everything in the cluster)
+        z_top = float(cp[:, 2].max())
+        if z_top < 0.5 * float(np.min(cm.rep.extents)) - 0.01:
+            return []
         # parts rest on the table: first try the cluster's horizontal principal axes with z up, then its full PCA
         # frame (tilted parts); each with every axis assignment the cluster's extents allow
         scored: list[Hypothesis] = []
         for frame in (_horizontal_frame, pca_canonical_frame):
             T_ws = frame(cp)
             local = transform_points(invert(T_ws), cp)
-            e_s = local.max(0) - local.min(0)
+            # robust box: a few stray points at a depth edge must not make a part look too wide for itself
+            l_lo, l_hi = np.percentile(local, 1, axis=0), np.percentile(local, 99, axis=0)
+            e_s = l_hi - l_lo
             e_m = cm.rep.extents
-            for R in CUBE_ROTATIONS:
+            for R in cm.rotations:
                 i, j = np.nonzero(R)  # canonical axis j lies along scene axis i
                 if np.all(e_s[i] <= 1.15 * e_m[j] + 0.015):
                     if frame is not _horizontal_frame:
                         scored.append(self._coarse(cm, coarse, T_ws @ _rot4(R), obs))
                         continue
+                    if z_top < 0.5 * e_m[j[i == 2][0]] - 0.01:
+                        continue  # standing this way it would rise far above the cluster
                     # resting on the table: centre half the vertical extent up, xy at the cluster's box centre
                     # (a centroid of the visible side would start ICP on the wrong face); where the model is
                     # longer than the cluster (an end hidden behind a nearer part), also flush with either end
                     # of it: render-and-compare tells which end is hidden and which would show empty table
                     offsets = []
                     for ax in (0, 1):
-                        m_len = e_m[j[i == ax][0]]
-                        mid = (local.max(0)[ax] + local.min(0)[ax]) / 2
+                        m_len, o_len = e_m[j[i == ax][0]], e_m[j[i == 1 - ax][0]]
+                        mid = (l_hi[ax] + l_lo[ax]) / 2
                         offs = [mid]
-                        if m_len > e_s[ax] + 0.02:
-                            offs += [local.min(0)[ax] + m_len / 2, local.max(0)[ax] - m_len / 2]
+                        # cut short along this axis only (the other one fits): a leg behind a nearer part
+                        if m_len > e_s[ax] + 0.02 and e_s[1 - ax] > 0.7 * o_len - 0.01:
+                            offs += [l_lo[ax] + m_len / 2, l_hi[ax] - m_len / 2]
                         offsets.append(offs)
                     for ox in offsets[0]:
                         for oy in offsets[1]:
@@ -457,14 +484,24 @@ class Identifier:
         scored.sort(key=lambda s: -s.score)
         return scored
 
-    def _scene_features(self, pts: np.ndarray, obs: Observation) -> tuple[Any, Any]:
+    def _scene_cloud(self, pts: np.ndarray, obs: Observation) -> Any:
+        """Coarse scene cloud with normals towards the camera (for features and top faces)."""
         import open3d as o3d
 
         v = self.params.voxel_coarse_m
         coarse = _o3d_cloud(pts).voxel_down_sample(v)
         coarse.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * v, max_nn=30))
         coarse.orient_normals_towards_camera_location(obs.eye)
-        return coarse, _fpfh(coarse, v)
+        return coarse
+
+    def _scene_features(self, pts: np.ndarray, obs: Observation) -> tuple[Any, Any]:
+        coarse = self._scene_cloud(pts, obs)
+        return coarse, _fpfh(coarse, self.params.voxel_coarse_m)
+
+    def _convincing(self, h: Hypothesis) -> bool:
+        """A coarse pose the image confirms: most of the posed model is seen where it should be, nothing through it."""
+        return (np.isfinite(h.score) and h.n_inliers >= self.params.min_inliers
+                and h.violation_frac <= 0.5 * self.params.max_violation and h.visible_fraction >= 0.75)
 
     def _patch_hyps(self, cm: ClassModel, coarse: Any, patches: list[tuple[np.ndarray, float, float]],
                     obs: Observation) -> list[Hypothesis]:
@@ -474,7 +511,7 @@ class Identifier:
         out = []
         for T_p, W, H in patches:
             z_top = T_p[2, 3]
-            for R in CUBE_ROTATIONS:
+            for R in cm.rotations:
                 i, j = np.nonzero(R)
                 jv = int(j[i == 2][0])
                 if abs(e_m[jv] - z_top) > max(0.012, 0.15 * e_m[jv]):
@@ -484,6 +521,12 @@ class Identifier:
                     continue  # far larger than the patch (a patch may be partly hidden, not mostly)
                 ox = [0.0] if W <= ex + 0.01 else [-(W - ex) / 2, (W - ex) / 2]
                 oy = [0.0] if H <= ey + 0.01 else [-(H - ey) / 2, (H - ey) / 2]
+                # a patch cut short along one side only (an end hidden behind a nearer part): also flush with
+                # either end of it
+                if ex > W + 0.02 and H > 0.7 * ey - 0.01:
+                    ox += [-(ex - W) / 2, (ex - W) / 2]
+                if ey > H + 0.02 and W > 0.7 * ex - 0.01:
+                    oy += [-(ey - H) / 2, (ey - H) / 2]
                 for dx in ox:
                     for dy in oy:
                         T0 = T_p @ _rot4(R)

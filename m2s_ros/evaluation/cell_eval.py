@@ -1,0 +1,126 @@
+"""`m2s-eval cell`: the full cell (arms, perception, planner) over random layouts; average completion rate.
+
+ACR = mean over trials of steps done / steps total (the paper's Table IV, in simulation). Each pose source gets
+its own cell bring-up (the pose estimator's checkpoint is a node parameter); each trial is a fresh job with its
+own layout seed, set on the executive with a parameter change, then `/assemble`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from m2s_ros.core.cell_config import REPO_ROOT
+
+ITEMS = {  # the four demo analogues: name -> item reference
+    "stool": "generated:demo_stool",
+    "shelf": "generated:shelf:1",
+    "chair": "generated:chair:1",
+    "box": "generated:box:1",
+}
+POSE_SOURCES = {  # name -> (job pose_source, pose_estimator checkpoint or None)
+    "ground_truth": ("ground_truth", None),
+    "mean_max": ("model", REPO_ROOT / "m2s_ros" / "assets" / "models" / "pose_mean_max.pt"),
+    "ours": ("model", REPO_ROOT / "m2s_ros" / "assets" / "models" / "pose_ours.pt"),
+}
+NODES = ["cell_sim", "left_arm_driver", "right_arm_driver", "scene_perception", "manual_planner",
+         "pose_estimator", "motion_planner", "assembly_executive"]
+
+
+def _job_file(folder: Path, name: str, item: str, pose_source: str, perception: str, seed: int) -> Path:
+    path = folder / f"{name}.yaml"
+    path.write_text(
+        "assembly_executive:\n  ros__parameters:\n    job:\n"
+        f"      name: {name}\n      item: '{item}'\n      planner: annotated\n      pose_source: {pose_source}\n"
+        f"      perception: {perception}\n      layout_seed: {seed}\n")
+    return path
+
+
+def _set_param(cell: Any, node: str, name: str, value: str) -> None:
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+    res = cell._call(SetParameters, f"/{node}/set_parameters", req, 10.0)
+    if not res.results[0].successful:
+        raise RuntimeError(f"cannot set {node}.{name}: {res.results[0].reason}")
+
+
+def run(items: list[str], sources: list[str], trials: int, perception: str, domain_id: int,
+        quiet: bool = False) -> dict[str, Any]:
+    from m2s_ros.ros.testing import running_cell
+
+    say = (lambda *_a: None) if quiet else (lambda m: print(m, flush=True))
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix="m2s_cell_eval_"))
+    for source in sources:
+        pose_source, checkpoint = POSE_SOURCES[source]
+        if checkpoint is not None and not checkpoint.exists():
+            say(f"{source}: checkpoint {checkpoint} absent: row left out")
+            continue
+        nodes = [n for n in NODES if not (pose_source == "ground_truth" and n == "pose_estimator")]
+        if perception == "oracle":
+            nodes = [n for n in nodes if n != "scene_perception"]
+        node_args = {"assembly_executive": ["-p", f"run_root:={work / 'runs'}"]}
+        if checkpoint is not None:
+            node_args["pose_estimator"] = ["-p", f"checkpoint:={checkpoint}"]
+        per_item: dict[str, Any] = {}
+        t_source = time.monotonic()
+        with running_cell(nodes=nodes, domain_id=domain_id, run_dir=work / f"cell_{source}",
+                          node_args=node_args) as cell:
+            for item in items:
+                rates = []
+                for trial in range(trials):
+                    name = f"eval_{source}_{item}_{trial}"
+                    job = _job_file(work, name, ITEMS[item], pose_source, perception, seed=100 + trial)
+                    _set_param(cell, "assembly_executive", "job", str(job))
+                    t0 = time.monotonic()
+                    ok, msg = cell.call_trigger("/assemble", timeout=1200.0)
+                    try:
+                        res = json.loads(msg)
+                    except json.JSONDecodeError:
+                        res = {"steps_done": 0, "steps_total": 0, "error": msg}
+                    total = max(1, int(res.get("steps_total") or 0))
+                    rates.append(int(res.get("steps_done") or 0) / total if res.get("steps_total") else 0.0)
+                    say(f"  {source:>12} {item:>6} trial {trial + 1}/{trials}: {res.get('steps_done')}/"
+                        f"{res.get('steps_total')} steps in {time.monotonic() - t0:.0f} s "
+                        f"{'' if ok else '(' + str(res.get('failed') or res.get('error')) + ')'}")
+                per_item[item] = round(sum(rates) / len(rates), 3)
+        acr = round(sum(per_item.values()) / len(per_item), 3) if per_item else 0.0
+        rows.append({"poses": source, "per_item": per_item, "acr": acr,
+                     "minutes": round((time.monotonic() - t_source) / 60, 1)})
+    return {"rows": rows, "trials": trials, "perception": perception}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="m2s-eval cell", description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--items", default=",".join(ITEMS), help=f"comma-separated subset of {','.join(ITEMS)}")
+    p.add_argument("--poses", default=",".join(POSE_SOURCES), help=f"subset of {','.join(POSE_SOURCES)}")
+    p.add_argument("--perception", choices=["registration", "oracle"], default="registration")
+    p.add_argument("--domain-id", type=int, default=61)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    items = [i for i in a.items.split(",") if i]
+    sources = [s for s in a.poses.split(",") if s]
+    for name, table in ((items, ITEMS), (sources, POSE_SOURCES)):
+        bad = [n for n in name if n not in table]
+        if bad:
+            p.error(f"unknown {bad}; choose from {list(table)}")
+    result = run(items, sources, a.trials, a.perception, a.domain_id, quiet=a.json)
+    print(f"\nAverage completion rate over {a.trials} trial(s) per item (perception: {a.perception})")
+    print(f"{'poses':>14} " + " ".join(f"{i:>7}" for i in items) + "     ACR  minutes")
+    for r in result["rows"]:
+        print(f"{r['poses']:>14} " + " ".join(f"{r['per_item'].get(i, float('nan')):>7.2f}" for i in items)
+              + f"  {r['acr']:>6.2f}  {r['minutes']:>7}")
+    if a.json:
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
