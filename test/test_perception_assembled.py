@@ -171,6 +171,22 @@ def _subassembly_truth(item_dir) -> np.ndarray:
     return best[1]
 
 
+def test_subassembly_of_the_sims_own_parts(cell, item_dir, after_step_1) -> None:
+    """The same scene with the subassembly as the sim has it (parts 0, 1, 3 at their relative poses there)."""
+    from m2s_ros.core.geometry import invert, pose_to_json
+
+    depth, K = after_step_1
+    T0 = AFTER_STEP_1["p0"]
+    sub = {"id": "sub", "meshes": [{"path": _mesh(item_dir, k), "pose": pose_to_json(invert(T0) @ AFTER_STEP_1[f"p{k}"])}
+                                   for k in (0, 1, 3)]}
+    bodies = [sub, _single(item_dir, 2), _single(item_dir, 4)]
+    truth = {"sub": (T0, sub), **{k: (AFTER_STEP_1[k], _single(item_dir, int(k[1:]))) for k in ("p2", "p4")}}
+    _ident, result = _detect(cell, bodies, depth, K)
+    _check(result, bodies, truth)
+    assert not [u for u in result.unknown if u.resting], result.to_json()["unknown"]
+    assert result.seconds < MAX_SECONDS, f"capture took {result.seconds:.2f} s"
+
+
 def test_subassembly_body_matches_the_simulated_parts(item_dir) -> None:
     T = _subassembly_truth(item_dir)
     assert not np.allclose(T, AFTER_STEP_1["p0"])  # the 90 degree turn described above

@@ -92,8 +92,10 @@ def cmd_demo(a: argparse.Namespace) -> int:
     result = run_demo(config=a.config, domain_id=_domain(a.domain_id) if a.domain_id is not None else None,
                       job=a.job, quiet=a.json)
     if a.json:
-        print(json.dumps(result))
-    return 0 if result.get("ok", True) else 1
+        print(json.dumps({k: result.get(k) for k in ("steps_done", "steps_total", "seconds", "report")}
+                         | {k: v for k, v in result.items() if k not in ("steps_done", "steps_total", "seconds", "report")}))
+    # a run that produced its report ran: failed steps are results (with reasons), not a crash of the command
+    return 0 if result.get("report") else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
