@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import Pose, PoseArray
+from geometry_msgs.msg import PoseArray
 from sensor_msgs.msg import Image
 from std_srvs.srv import SetBool, Trigger
 
@@ -22,8 +22,8 @@ from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure
 from m2s_ros.core.cell_config import REPO_ROOT
-from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, pose_to_pq
-from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, run_node
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json
+from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, pose_array, run_node
 
 # motion-planner failure codes -> the run report's reasons
 _PLAN_REASONS = {"no_ik": "no_ik", "start_in_collision": "no_path", "goal_in_collision": "no_path",
@@ -385,16 +385,7 @@ class AssemblyExecutive(M2SNode):
         self.get_logger().info(f"[{phase}] {message}")
 
     def publish_targets(self, targets: dict[str, np.ndarray]) -> None:
-        msg = PoseArray()
-        msg.header.frame_id = "world"
-        msg.header.stamp = self.get_clock().now().to_msg()
-        for T in targets.values():
-            p, q = pose_to_pq(T)
-            pose = Pose()
-            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
-            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
-            msg.poses.append(pose)
-        self.pub_targets.publish(msg)
+        self.pub_targets.publish(pose_array("world", list(targets.values()), self.get_clock().now().to_msg()))
 
     def cancel_requested(self) -> bool:
         return self._cancel.is_set()

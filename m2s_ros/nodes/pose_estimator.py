@@ -16,12 +16,11 @@ import threading
 from typing import Any
 
 import torch
-from geometry_msgs.msg import Pose, PoseArray
+from geometry_msgs.msg import PoseArray
 
-from m2s_ros.core.geometry import pose_to_pq
 from m2s_ros.core.model.inference import DEFAULT_CHECKPOINT, PoseEstimator
 from m2s_ros.core.model.service import RequestError, estimate_reply
-from m2s_ros.ros.framework import QOS_DEFAULT, JsonServiceError, M2SNode, run_node
+from m2s_ros.ros.framework import QOS_DEFAULT, JsonServiceError, M2SNode, pose_array, run_node
 
 
 class PoseEstimatorNode(M2SNode):
@@ -64,16 +63,7 @@ class PoseEstimatorNode(M2SNode):
         return reply
 
     def _publish(self, frame: str, transforms: list) -> None:
-        msg = PoseArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = frame
-        for T in transforms:
-            p, q = pose_to_pq(T)
-            pose = Pose()
-            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
-            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
-            msg.poses.append(pose)
-        self.poses_pub.publish(msg)
+        self.poses_pub.publish(pose_array(frame, transforms, self.get_clock().now().to_msg()))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -61,6 +61,25 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
+def pose_array(frame_id: str, transforms: list[np.ndarray], stamp: Any = None) -> Any:
+    """geometry_msgs/PoseArray of 4x4 poses in `frame_id`."""
+    from geometry_msgs.msg import Pose, PoseArray
+
+    from m2s_ros.core.geometry import pose_to_pq
+
+    msg = PoseArray()
+    msg.header.frame_id = frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+    for T in transforms:
+        p, q = pose_to_pq(T)
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+        msg.poses.append(pose)
+    return msg
+
+
 def dumps(payload: Any) -> str:
     """JSON text of a payload; numpy arrays and scalars allowed; NaN refused (not valid JSON)."""
     return json.dumps(payload, default=_json_default, allow_nan=False)
