@@ -331,6 +331,9 @@ class RosCellPort:
 class AssemblyExecutive(M2SNode):
     def __init__(self) -> None:
         super().__init__("assembly_executive")
+        for name, default in (("job", "stool"), ("run_root", ""), ("cell_backend", "sim")):
+            if not self.has_parameter(name):  # declared, so `m2s param set` can change them at run time
+                self.declare_parameter(name, str(self.params.get(name, default)))
         self.job_ref = str(self.param("job", "stool"))
         self.run_root = Path(str(self.param("run_root", "") or (REPO_ROOT / "runs" / "jobs")))
         self._busy = threading.Lock()

@@ -104,7 +104,15 @@ def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> Prepar
     else:
         meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
         base = f"p{_largest_part(item)}"
-        layout = random_layout(meshes, cell, seed=job.layout_seed, base_part=base)
+        layout = None
+        for attempt in range(8):  # a draw whose parts do not fit on the table is redrawn (seeded, so repeatable)
+            try:
+                layout = random_layout(meshes, cell, seed=job.layout_seed + 7919 * attempt, base_part=base)
+                break
+            except ValueError as e:
+                log.info("layout seed %d: %s; drawing again", job.layout_seed + 7919 * attempt, e)
+        if layout is None:
+            raise ValueError(f"job {job.name}: the parts of {item.name} do not fit on the table in 8 layouts")
         layout_file.write_text(json.dumps({k: pose_to_json(v) for k, v in layout.items()}, indent=1))
     return PreparedJob(job, item, item_dir, manual_dir, layout)
 

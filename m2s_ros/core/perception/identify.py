@@ -6,8 +6,13 @@ point-to-plane ICP (scene -> model, robust kernel, so extra points of a touching
 render-and-compare: scene points explained by the posed model, minus pixels where the posed model would hide
 surface that the camera actually sees behind it (free-space violations). The best accepted hypothesis over all
 clusters is taken, its points removed, and the search repeats on what is left (several parts in one cluster), until
-nothing acceptable remains. Instances of equivalent bodies are then assigned (Hungarian; nearest previous pose when
-there is one). What is left over is reported as unknown objects; bodies never found are reported missing.
+nothing acceptable remains. An accepted part takes its points from every cluster (a part cut in two by a nearer one
+is two clusters), and what is left of a cluster is split into its connected pieces (legs standing on a seat, once
+the seat is taken). Where a cluster is shorter than the model along one side (an end hidden behind a nearer part),
+poses flush with either end are tried too; axis assignments are enumerated modulo the shape's symmetry, and feature
+matching runs only where no top face already gives a pose the image confirms. Instances of equivalent bodies are
+then assigned (Hungarian; nearest previous pose when there is one). What is left over is reported as unknown
+objects; bodies never found are reported missing.
 """
 from __future__ import annotations
 
@@ -416,7 +421,7 @@ class Identifier:
         return dets, unknown
 
     def _split(self, c: Candidate, mask: np.ndarray, shape: tuple[int, int], first_index: int) -> list[Candidate]:
-        """The active points of a cluster as new candidates when they form several pieces (else [])"""
+        """The active points of a cluster as new candidates when they form several pieces (else [])."""
         if mask.sum() < self.params.min_inliers:
             return []
         pieces = cluster(SceneCloud(c.points[mask], c.pix[mask], shape), self.segment_params)
@@ -494,12 +499,8 @@ class Identifier:
         coarse.orient_normals_towards_camera_location(obs.eye)
         return coarse
 
-    def _scene_features(self, pts: np.ndarray, obs: Observation) -> tuple[Any, Any]:
-        coarse = self._scene_cloud(pts, obs)
-        return coarse, _fpfh(coarse, self.params.voxel_coarse_m)
-
     def _convincing(self, h: Hypothesis) -> bool:
-        """A coarse pose the image confirms: most of the posed model is seen where it should be, nothing through it."""
+        """A coarse pose the image confirms: most of the posed model seen where it should be, none seen through."""
         return (np.isfinite(h.score) and h.n_inliers >= self.params.min_inliers
                 and h.violation_frac <= 0.5 * self.params.max_violation and h.visible_fraction >= 0.75)
 
