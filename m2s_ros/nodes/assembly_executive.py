@@ -79,7 +79,9 @@ class RosCellPort:
         for b in self.bodies.values():
             if b.id in self.poses:
                 bodies.append({**self._body_json(b), "pose": pose_to_json(self.poses[b.id])})
-        self._json("/motion_planner/set_scene", {"bodies": bodies, "held": held or self.held}, timeout=20.0)
+        scene = {"bodies": bodies, "held": held or self.held}
+        self.record.path("planning_scene.json").write_text(json.dumps(scene))  # the last scene, for debugging
+        self._json("/motion_planner/set_scene", scene, timeout=20.0)
 
     # -- CellPort ---------------------------------------------------------------------------------------------------
     def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:

@@ -14,6 +14,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from m2s_ros.core.assembly.alignment import ComponentEstimate, choose_base, pose_error, world_targets
 from m2s_ros.core.assembly.run_record import RunRecord
@@ -110,6 +111,7 @@ class AssemblyRunner:
         self.fixed: set[str] = set(state.get("fixed", []))
         self.results: list[dict[str, Any]] = list(state.get("results", []))
         self._symmetry_cache: dict[tuple, list[np.ndarray]] = {}
+        self._point_cache: dict[int, np.ndarray] = {}
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -168,31 +170,24 @@ class AssemblyRunner:
         """World targets of the step's components. A symmetric base (a square seat seen upside down is the same
         seat) is ambiguous: its symmetric variant that keeps the result above the table is taken."""
         if self.pose_source == "ground_truth":
-            estimates = None
-        else:
-            image = self.manual_images.get(step.step_id)
-            if image is None:
-                raise StepFailure("no_manual_image", f"step {step.index} has no manual image")
-            clouds = {c.id: self.body_cloud(c) for c in comps}
-            est = self.port.estimate(step.index, image, clouds, self._component_equivalence(comps))
-            missing = [c.id for c in comps if c.id not in est]
-            if missing:
-                raise StepFailure("estimate_failed", f"no pose for {missing}")
-            estimates = est
+            return self._ground_truth_targets(comps, base, poses)
+        image = self.manual_images.get(step.step_id)
+        if image is None:
+            raise StepFailure("no_manual_image", f"step {step.index} has no manual image")
+        clouds = {c.id: self.body_cloud(c) for c in comps}
+        est = self.port.estimate(step.index, image, clouds, self._component_equivalence(comps))
+        missing = [c.id for c in comps if c.id not in est]
+        if missing:
+            raise StepFailure("estimate_failed", f"no pose for {missing}")
         best, best_depth = None, -np.inf
         for S in self.symmetries(base):
             T_base = poses[base.id] @ S
-            if estimates is None:
-                # the assembled item has every part's mesh frame in one place: the base's member frame fixes it
-                T_world_item = T_base @ base.offsets[base.parts[0]]
-                targets = {c.id: T_world_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
-            else:
-                comps_est = [ComponentEstimate(c.id, T_base if c.id == base.id else poses[c.id], estimates[c.id][1],
-                                               estimates[c.id][0]) for c in comps]
-                try:
-                    targets = world_targets(comps_est, base.id)
-                except ValueError as e:
-                    raise StepFailure("estimate_invalid", str(e)) from e
+            comps_est = [ComponentEstimate(c.id, T_base if c.id == base.id else poses[c.id], est[c.id][1],
+                                           est[c.id][0]) for c in comps]
+            try:
+                targets = world_targets(comps_est, base.id)
+            except ValueError as e:
+                raise StepFailure("estimate_invalid", str(e)) from e
             targets[base.id] = poses[base.id]
             lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
             if lowest > best_depth + 1e-6:
@@ -200,6 +195,37 @@ class AssemblyRunner:
             if lowest >= -0.005:
                 break
         return best
+
+    def _ground_truth_targets(self, comps: list[Body], base: Body, poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Targets from the assembled item itself (every part's mesh frame coincides when assembled).
+
+        Where the item sits is fixed by registering it to the base as it really is: each member's frame, under
+        each of its symmetries, is a candidate for the item frame; the one whose assembled members cover the
+        base's real members (Chamfer) and keeps the rest above the table wins.
+        """
+        actual = np.concatenate([transform_points(poses[base.id] @ base.offsets[p], self._points(p)) for p in base.parts])
+        tree = cKDTree(actual)
+        # a symmetric variant moves points along the surface: tolerate the sampling's own spacing
+        spacing = float(np.sqrt(sum(self.meshes[p].area for p in base.parts) / len(actual)))
+        tol = max(0.005, 1.5 * spacing)
+        best, best_key = None, None
+        for p in base.parts:
+            for S in self.symmetries(Body(f"p{p}", [p], {p: np.eye(4)})):
+                T_item = poses[base.id] @ base.offsets[p] @ S
+                assembled = np.concatenate([transform_points(T_item, self._points(q)) for q in base.parts])
+                fit = float(np.mean(tree.query(assembled)[0]))
+                targets = {c.id: T_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
+                lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
+                key = (fit > tol, -min(lowest, 0.0), fit)  # fits the real base first, then above the table
+                if best_key is None or key < best_key:
+                    best, best_key = targets, key
+        best[base.id] = poses[base.id]
+        return best
+
+    def _points(self, part: int, n: int = 1024) -> np.ndarray:
+        if part not in self._point_cache:
+            self._point_cache[part] = trimesh.sample.sample_surface(self.meshes[part], n, seed=self.seed + part)[0]
+        return self._point_cache[part]
 
     def _lowest_point(self, body: Body, T_world_body: np.ndarray) -> float:
         verts = np.concatenate([transform_points(T_world_body @ body.offsets[p], self.meshes[p].vertices)
@@ -223,6 +249,56 @@ class AssemblyRunner:
             raise StepFailure("estimate_too_far", f"{body.id}'s target is {np.linalg.norm(target[:3, 3]):.2f} m away")
 
     # -- the job --------------------------------------------------------------------------------------------------
+    def _merge(self, c: Body, base: Body, T_base_c: np.ndarray) -> None:
+        """`c` joins `base`: the new body keeps the base's frame; members keep their pose relative to it."""
+        for p in c.parts:
+            base.offsets[p] = T_base_c @ c.offsets[p]
+        base.parts = sorted(base.parts + c.parts)
+        del self.bodies[c.id]
+
+    def _insert_and_verify(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray,
+                           T_world_base: np.ndarray) -> None:
+        dp, da = self.port.insertion_error(c, [target @ S for S in self.symmetries(c)])
+        if dp > self.tol_pos or da > self.tol_ang:
+            self.port.release(arm)
+            raise StepFailure("off_target", f"{c.id} is {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg "
+                              f"from its target; not fastened")
+        self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
+        self.port.fasten(c, base)
+        self.port.release(arm)
+        # verification: the part must be seen where it was meant to go
+        expect = getattr(self.port, "expect", None)
+        if expect:
+            expect(c.id, target)
+        self.progress(k - 1, total, "verify", f"step {k}: checking where {c.id} ended")
+        now = self.port.locate(list(self.bodies.values()))
+        if c.id not in now:
+            raise StepFailure("verify_failed", f"{c.id} was not seen after fastening")
+        dp, da = min((pose_error(now[c.id], target @ S) for S in self.symmetries(c)), key=lambda e: e[0] + 0.1 * e[1])
+        if dp > 2 * self.tol_pos or da > 2 * self.tol_ang:  # perception noise on top of the capture range
+            raise StepFailure("verify_failed", f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
+        self._merge(c, base, invert(T_world_base) @ target)  # fastened where it was meant to go
+
+    def _place_measured(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray) -> None:
+        """Without an insertion check: look where the part is, fasten if close, keep the measured relation."""
+        expect = getattr(self.port, "expect", None)
+        if expect:
+            expect(c.id, target)  # where the placed part should be seen (identity of identical parts)
+        self.progress(k - 1, total, "verify", f"step {k}: checking where {c.id} ended")
+        now = self.port.locate(list(self.bodies.values()))
+        if c.id not in now or base.id not in now:
+            self.port.release(arm)
+            raise StepFailure("part_dropped", f"{c.id} was not seen after placing")
+        # a symmetric part seen in a symmetric pose is where it should be
+        dp, da = min((pose_error(now[c.id], target @ S) for S in self.symmetries(c)), key=lambda e: e[0] + 0.1 * e[1])
+        if dp > self.tol_pos or da > self.tol_ang:
+            self.port.release(arm)
+            raise StepFailure("off_target", f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
+        self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
+        self.port.fasten(c, base)
+        self.port.release(arm)
+        self._merge(c, base, invert(now[base.id]) @ now[c.id])
+
     def run(self) -> dict[str, Any]:
         total = len(self.steps)
         self.record.event("run_start", steps_total=total, resumed_steps=len(self.done))
@@ -305,45 +381,12 @@ class AssemblyRunner:
             self.progress(k - 1, total, "place", f"step {k}: {arm} places {c.id}")
             self.port.place(arm, c, targets[c.id])
             # the insertion: a port that knows where the held part really is (the simulator's contact model, or an
-            # operator on hardware) says whether it is in tolerance; fastening happens only then
+            # operator on hardware) says whether it is in tolerance; fastening happens only then, at the target
             check = getattr(self.port, "insertion_error", None)
             if check:
-                dp, da = check(c, [targets[c.id] @ S for S in self.symmetries(c)])
-                if dp > self.tol_pos or da > self.tol_ang:
-                    self.port.release(arm)
-                    raise StepFailure("off_target", f"{c.id} is {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg "
-                                      f"from its target; not fastened")
-                self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
-                self.port.fasten(c, base)
-                self.port.release(arm)
-            expect = getattr(self.port, "expect", None)
-            if expect:
-                expect(c.id, targets[c.id])  # where the placed part should be seen (identity of identical parts)
-            self.progress(k - 1, total, "verify", f"step {k}: checking where {c.id} ended")
-            now = self.port.locate(list(self.bodies.values()))
-            if c.id not in now or base.id not in now:
-                if not check:
-                    self.port.release(arm)
-                raise StepFailure("part_dropped", f"{c.id} was not seen after placing")
-            # a symmetric part seen in a symmetric pose is where it should be
-            dp, da = min((pose_error(now[c.id], targets[c.id] @ S) for S in self.symmetries(c)),
-                         key=lambda e: e[0] + 0.1 * e[1])
-            tol_scale = 2.0 if check else 1.0  # after fastening this is verification (perception noise allowed)
-            if dp > tol_scale * self.tol_pos or da > tol_scale * self.tol_ang:
-                if not check:
-                    self.port.release(arm)
-                raise StepFailure("off_target" if not check else "verify_failed",
-                                  f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from its target")
-            if not check:
-                self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
-                self.port.fasten(c, base)
-                self.port.release(arm)
-            # the new body keeps the base's frame; members keep where they really are relative to it
-            T_base_c = invert(now[base.id]) @ now[c.id]
-            for p in c.parts:
-                base.offsets[p] = T_base_c @ c.offsets[p]
-            base.parts = sorted(base.parts + c.parts)
-            del self.bodies[c.id]
+                self._insert_and_verify(k, total, arm, c, base, targets[c.id], poses[base.id])
+            else:
+                self._place_measured(k, total, arm, c, base, targets[c.id])
         self.fixed.add(base.id)
         self.done.append(step.step_id)
         self._save()  # fastened is final: saved before anyone hears of it, so a crash now never redoes it
