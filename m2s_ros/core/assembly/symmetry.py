@@ -61,4 +61,24 @@ def mesh_symmetries(meshes: list[trimesh.Trimesh], n: int = 2048, seed: int = 0,
     if len(pts) < n // 2:
         pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
     spacing = float(np.sqrt(mesh.area / max(len(pts), 1)))
-    return symmetry_transforms(np.vstack([pts, mesh.vertices]), tol=tol, spacing=spacing)
+    found = symmetry_transforms(np.vstack([pts, mesh.vertices]), tol=tol, spacing=spacing)
+    return [_refine(S, np.asarray(mesh.vertices)) for S in found]
+
+
+def _refine(S: np.ndarray, vertices: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """Snap an approximate symmetry to the exact one: the vertices map onto vertices (ICP with Kabsch)."""
+    if np.allclose(S, np.eye(4), atol=1e-9):
+        return np.eye(4)
+    tree = cKDTree(vertices)
+    for _ in range(iterations):
+        moved = transform_points(S, vertices)
+        _, idx = tree.query(moved)
+        src, dst = vertices, vertices[idx]
+        cs, cd = src.mean(0), dst.mean(0)
+        U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        S = np.eye(4)
+        S[:3, :3] = R
+        S[:3, 3] = cd - R @ cs
+    return S
