@@ -6,7 +6,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from m2s_ros.core.geometry import invert, transform_points
+from m2s_ros.core.geometry import transform_points
 from m2s_ros.core.model.checkpoint import load_model, save_checkpoint
 from m2s_ros.core.model.data import FLIPS, collate, symmetry_flips, synthetic_samples
 from m2s_ros.core.model.evaluate import aggregate, step_records

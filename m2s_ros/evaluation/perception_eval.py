@@ -76,8 +76,9 @@ def match_errors(result: Any, bodies: list[Any], truth: dict[str, np.ndarray], g
     return rows
 
 
-def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, config: str | None = None
-        ) -> dict[str, Any]:
+def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, config: str | None = None,
+        only: set[int] | None = None) -> dict[str, Any]:
+    """`only`: run just these trial numbers (same layouts and noise as in the full run, for debugging misses)."""
     from m2s_ros.core.cell_config import CellConfig
     from m2s_ros.core.perception.depth_noise import apply_depth_noise
     from m2s_ros.core.perception.identify import Identifier
@@ -96,6 +97,8 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
     with tempfile.TemporaryDirectory(prefix="m2s_perception_eval_") as tmp, SceneRenderer(cell.camera, cell.table_size) as r:
         idents: dict[str, tuple[Identifier, list[dict[str, Any]]]] = {}
         for t in range(trials):
+            if only is not None and t not in only:
+                continue
             item = items[t % len(items)]
             if item.name not in idents:
                 specs = item_bodies(item, Path(tmp) / item.name)
@@ -140,7 +143,12 @@ def run(trials: int, seed: int = 0, noise: bool = True, oracle: bool = False, co
             false_pos += n_fp
             per_trial.append({"trial": t, "item": item.name, "parts": len(trial_rows), "identified": n_ok,
                               "absent": len(absent), "false_positives": n_fp, "unknown": len(res.unknown),
-                              "seconds": round(res.seconds, 3)})
+                              "seconds": round(res.seconds, 3),
+                              "per_part": [{"id": rw["id"], "identified": rw["identified"],
+                                            "trans_mm": None if rw["trans_m"] is None else round(1e3 * rw["trans_m"], 2),
+                                            "rot_deg": None if rw["rot_rad"] is None
+                                            else round(float(np.degrees(rw["rot_rad"])), 2)}
+                                           for rw in trial_rows]})
             log.info("trial %d %-22s %d/%d identified, %d left out, %d false positives, %d unknown, %.2f s", t,
                      item.name, n_ok, len(trial_rows), len(absent), n_fp, len(res.unknown), res.seconds)
     ok = [rw for rw in rows if rw["identified"]]
@@ -165,11 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--oracle", action="store_true",
                     help="ORACLE: candidates from the simulator's segmentation (evaluation only)")
     ap.add_argument("--config", default=None, help="cell params YAML (default config/cell.yaml)")
+    ap.add_argument("--only", type=int, nargs="+", default=None, help="run only these trial numbers")
+    ap.add_argument("--verbose", action="store_true", help="per-trial, per-part report (misses with their errors)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if not args.json else logging.WARNING, format="%(message)s")
     t0 = time.perf_counter()
-    out = run(args.trials, args.seed, noise=not args.no_noise, oracle=args.oracle, config=args.config)
+    out = run(args.trials, args.seed, noise=not args.no_noise, oracle=args.oracle, config=args.config,
+              only=set(args.only) if args.only else None)
     s = out["summary"]
     if True:  # the human summary always; with --json the JSON object follows as the last line
         print(f"perception over {args.trials} trials ({out['parts']} parts, noise {'on' if out['noise'] else 'off'}"
@@ -182,6 +193,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  false positives {out['false_positives']} (detections of parts left off the table)")
         print(f"  runtime         {s['seconds']:.2f} s per capture (wall clock, this machine's load included; "
               f"{out['cpu_seconds']:.2f} s CPU, all threads)")
+    if args.verbose:
+        for tr in out["trials"]:
+            miss = []
+            for pp in tr["per_part"]:
+                if not pp["identified"]:
+                    why = ("not detected" if pp["trans_mm"] is None
+                           else f"{pp['trans_mm']:.1f} mm, {pp['rot_deg']:.1f} deg")
+                    miss.append(f"{pp['id']} ({why})")
+            print(f"  trial {tr['trial']:3d} {tr['item']:22s} {tr['identified']}/{tr['parts']}"
+                  + (f"  missed: {', '.join(miss)}" if miss else ""))
     if args.json:
         print(json.dumps(s))
     return 0

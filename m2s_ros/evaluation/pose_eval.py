@@ -97,7 +97,8 @@ def format_table(results: dict[str, Any], meta: dict[str, Any]) -> str:
         trained = f"{tt / 60:.1f} min, {mt.get('samples_seen')} samples" if tt is not None else "?"
         for fam, m in fams.items():
             lines.append(f"| {LABELS.get(method, method)} | {fam} | {m['n_steps']} | {m['n_components']} | "
-                         f"{m['GD']:.3f} | {m['GD_sym']:.3f} | {m['RMSE']:.3f} | {m['CD']:.4f} | {m['PA']:.3f} | {m['PA_step']:.3f} | "
+                         f"{m['GD']:.3f} | {m['GD_sym']:.3f} | {m['RMSE']:.3f} | {m['CD']:.4f} | {m['PA']:.3f} | "
+                         f"{m['PA_step']:.3f} | "
                          f"{trained if fam == 'all' else ''} |")
     return "\n".join(lines)
 

@@ -100,7 +100,8 @@ def aggregate(records: Sequence[dict[str, Any]], threshold: float = PA_THRESHOLD
         gd_sym = np.concatenate([r.get("gd_sym", r["gd"]) for r in rs])
         te = np.concatenate([r["te"] for r in rs])
         step_ok = [float(np.mean(r["cd"]) < threshold) for r in rs]
-        out[fam] = {"GD": float(gd.mean()), "GD_sym": float(gd_sym.mean()), "RMSE": float(np.sqrt(np.mean(te ** 2))), "CD": float(cd.mean()),
+        out[fam] = {"GD": float(gd.mean()), "GD_sym": float(gd_sym.mean()),
+                    "RMSE": float(np.sqrt(np.mean(te ** 2))), "CD": float(cd.mean()),
                     "PA": float(np.mean(cd < threshold)), "PA_step": float(np.mean(step_ok)),
                     "n_steps": len(rs), "n_components": int(len(cd))}
     return out

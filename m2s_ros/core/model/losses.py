@@ -30,7 +30,8 @@ class LossWeights:
     chamfer: float = 1.0
     point_mse: float = 20.0
     equiv: float = 0.1
-    chamfer_points: int = 128  # Chamfer on the first this-many points (clouds are in random order): O(N^2), 5x cheaper than 256
+    # Chamfer on the first this-many points (clouds are in random order): it is O(N^2); 128 is 5x cheaper than 256
+    chamfer_points: int = 128
 
 
 def geodesic(Ra: torch.Tensor, Rb: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

@@ -60,6 +60,8 @@ class IdentifyParams:
     max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
     max_classes_fine: int = 2  # classes refined per candidate ...
     class_shortlist: float = 0.6  # ... unless their coarse score is this close to the best
+    class_tie: float = 0.9  # classes this close to the best coarse score are always refined (a 0.402 m leg, a
+    # 0.408 m and a 0.363 m stick look alike coarsely: the joint assignment needs each one's fine score)
     seed: int = 0
 
 
@@ -316,7 +318,7 @@ class Identifier:
         global_done: set[int] = set()
         dets: list[Detection] = []
         while True:
-            best: tuple[float, int, int, Hypothesis] | None = None
+            options: list[tuple[float, int, int, Hypothesis]] = []
             for c in candidates:
                 m = active[c.index]
                 if m.sum() < p.min_inliers:
@@ -326,46 +328,55 @@ class Identifier:
                     if (c.index, cm.index) not in coarse:
                         coarse[(c.index, cm.index)] = self._coarse_register(cm, c.points[m], obs)
                 # global registration only where no class explains the cluster from its principal axes: touching
-                # parts, unusual resting poses (it is the slow part, and useless for the wrong classes)
-                ratio = max((h.n_inliers / max(h.n_scored, 1) for cm in live for h in coarse[(c.index, cm.index)]
-                             if h.violation_frac <= p.max_violation), default=0.0)
-                want_global = p.global_registration == "always" or (p.global_registration == "auto" and ratio < 0.8)
-                if want_global and c.index not in global_done:
-                    global_done.add(c.index)
-                    cloud = self._scene_cloud(c.points[m], obs)
-                    patches = _top_patches(np.asarray(cloud.points), p.voxel_coarse_m)
-                    for cm in live:
-                        hs = coarse[(c.index, cm.index)] + self._patch_hyps(cm, cloud, patches, obs)
-                        coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
-                    # feature matching (the slowest step) only where no top face gives a pose that the image
-                    # confirms; once that part is taken, what is left of the cluster gets its own chance
-                    if p.global_registration == "always" or not any(
-                            self._convincing(h) for cm in live for h in coarse[(c.index, cm.index)][:2]):
-                        scene_f = (cloud, _fpfh(cloud, p.voxel_coarse_m))
+                # parts, unusual resting poses (it is the slow part, and useless for the wrong classes); and, as a
+                # second pass, where a class seemed to explain it coarsely but no fine pose was accepted (a lying
+                # leg's coarse pose in a stick's cloud with a few stray points: the top faces give the stick)
+                for second in (False, True):
+                    ratio = max((h.n_inliers / max(h.n_scored, 1) for cm in live for h in coarse[(c.index, cm.index)]
+                                 if h.violation_frac <= p.max_violation), default=0.0)
+                    want_global = p.global_registration == "always" or (p.global_registration == "auto"
+                                                                             and (ratio < 0.8 or second))
+                    if want_global and c.index not in global_done:
+                        global_done.add(c.index)
+                        for key in [kk for kk in fine if kk[0] == c.index]:
+                            del fine[key]  # new coarse poses: refine again
+                        cloud = self._scene_cloud(c.points[m], obs)
+                        patches = _top_patches(np.asarray(cloud.points), p.voxel_coarse_m)
                         for cm in live:
-                            hs = coarse[(c.index, cm.index)] + self._global_hyps(cm, scene_f, obs)
+                            hs = coarse[(c.index, cm.index)] + self._patch_hyps(cm, cloud, patches, obs)
                             coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
-                # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
-                ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
-                                key=lambda cm: -coarse[(c.index, cm.index)][0].score)
-                if not ranked:
-                    continue
-                top = coarse[(c.index, ranked[0].index)][0].score
-                accepted = 0
-                for n, cm in enumerate(ranked):
-                    key = (c.index, cm.index)
-                    if n >= p.max_classes_fine and (accepted or n >= 2 * p.max_classes_fine):
+                        # feature matching (the slowest step) only where no top face gives a pose that the image
+                        # confirms; once that part is taken, what is left of the cluster gets its own chance
+                        if p.global_registration == "always" or not any(
+                                self._convincing(h) for cm in live for h in coarse[(c.index, cm.index)][:2]):
+                            scene_f = (cloud, _fpfh(cloud, p.voxel_coarse_m))
+                            for cm in live:
+                                hs = coarse[(c.index, cm.index)] + self._global_hyps(cm, scene_f, obs)
+                                coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
+                    # refine only the classes whose coarse fit competes; fall back down the list if they are rejected
+                    ranked = sorted((cm for cm in live if coarse[(c.index, cm.index)]),
+                                    key=lambda cm: -coarse[(c.index, cm.index)][0].score)
+                    if not ranked:
                         break
-                    if accepted and coarse[key][0].score < p.class_shortlist * top:
+                    top = coarse[(c.index, ranked[0].index)][0].score
+                    accepted = 0
+                    for n, cm in enumerate(ranked):
+                        key = (c.index, cm.index)
+                        tie = top > 0 and coarse[key][0].score >= p.class_tie * top
+                        if n >= p.max_classes_fine and (accepted or n >= 2 * p.max_classes_fine) and not tie:
+                            break
+                        if accepted and coarse[key][0].score < p.class_shortlist * top:
+                            break
+                        if key not in fine:
+                            fine[key] = self._refine(cm, c.points[m], coarse[key], obs)
+                        h = fine[key]
+                        if h is None:
+                            continue
+                        accepted += 1
+                        options.append((h.score, c.index, cm.index, h))
+                    if accepted or c.index in global_done or p.global_registration != "auto":
                         break
-                    if key not in fine:
-                        fine[key] = self._refine(cm, c.points[m], coarse[key], obs)
-                    h = fine[key]
-                    if h is None:
-                        continue
-                    accepted += 1
-                    if best is None or h.score > best[0]:
-                        best = (h.score, c.index, cm.index, h)
+            best = _joint_pick(options, remaining)
             if best is None:
                 break
             _, ci, k, h = best
@@ -651,6 +662,42 @@ class Identifier:
         dets.sort(key=lambda d: d.label)
         for j, u in enumerate(unknown):
             u.label = len(dets) + j + 1
+
+
+def _joint_pick(options: list[tuple[float, int, int, Hypothesis]], remaining: dict[int, int]
+                ) -> tuple[float, int, int, Hypothesis] | None:
+    """The next part to accept: the best-scoring pair of the assignment of candidates to the remaining class
+    instances that maximises the total score, not simply the best pair.
+
+    Greedy choice goes wrong where classes look alike: a thin 0.408 m stick fitted (floating a little) into a lying
+    0.402 m leg's cloud may score a few points above the leg itself, and taking it leaves the real stick to the
+    0.363 m stick class and that class's last instance missing. Jointly, leg-in-leg plus stick-in-stick explains
+    more of the scene. One part per candidate per round: parts of a multi-part cluster follow in later rounds.
+    """
+    if not options:
+        return None
+    rows = sorted({o[1] for o in options})
+    cols = [k for k in sorted({o[2] for o in options}) for _ in range(max(remaining.get(k, 0), 0))]
+    if not cols:
+        return None
+    r_ix = {ci: n for n, ci in enumerate(rows)}
+    W = np.zeros((len(rows), len(cols)))
+    pick: dict[tuple[int, int], tuple[float, int, int, Hypothesis]] = {}
+    for o in options:
+        key = (o[1], o[2])
+        if key not in pick or o[0] > pick[key][0]:
+            pick[key] = o
+    for (ci, k), o in pick.items():
+        # accepted hypotheses only; a tiny floor keeps a (rare) negative score a possible choice over none
+        w = max(float(o[0]), 1e-3)
+        for n, kk in enumerate(cols):
+            if kk == k:
+                W[r_ix[ci], n] = w
+    rr, cc = linear_sum_assignment(W, maximize=True)
+    chosen = [pick[(rows[a], cols[b])] for a, b in zip(rr, cc) if W[a, b] > 0]
+    if not chosen:
+        return max(options, key=lambda o: o[0])
+    return max(chosen, key=lambda o: o[0])
 
 
 def _top_patches(points: np.ndarray, voxel: float, band_m: float = 0.006, min_points: int = 12

@@ -86,17 +86,13 @@ def backproject(depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray) -
 def fit_table_plane(points: np.ndarray, search_m: float = 0.03, rng: np.random.Generator | None = None
                     ) -> np.ndarray | None:
     """Plane (a, b, c, d), normal up, of the table near z = 0 by RANSAC; None if there is no table in view."""
-    import open3d as o3d
-
     near = points[np.abs(points[:, 2]) < search_m]
     if len(near) < 200:
         return None
     rng = rng or np.random.default_rng(0)
     if len(near) > 20000:
         near = near[rng.choice(len(near), 20000, replace=False)]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
-    o3d.utility.random.seed(int(rng.integers(1 << 30)))
-    plane, inliers = pc.segment_plane(distance_threshold=0.004, ransac_n=3, num_iterations=200)
+    plane, inliers = _ransac_plane(near, 0.004, 200, rng)
     plane = np.asarray(plane, float)
     if plane[2] < 0:
         plane = -plane
@@ -109,6 +105,27 @@ def fit_table_plane(points: np.ndarray, search_m: float = 0.03, rng: np.random.G
     _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
     n = vt[2] if vt[2][2] > 0 else -vt[2]
     return np.array([*n, -float(n @ c)])
+
+
+def _ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Plane (a, b, c, d) with the most points within `threshold`, and their indices.
+
+    numpy, not open3d's segment_plane: that one is multi-threaded and not repeatable run to run, and a slightly
+    different table plane changes which points of a thin part lie above the table (and so what is identified).
+    """
+    tri = points[rng.integers(0, len(points), size=(iterations, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", n, tri[ok, 0])
+    if not len(n):
+        return np.array([0.0, 0.0, 1.0, 0.0]), np.arange(0)
+    counts = (np.abs(points @ n.T + d) < threshold).sum(axis=0)
+    b = int(np.argmax(counts))
+    plane = np.array([*n[b], d[b]])
+    return plane, np.flatnonzero(np.abs(points @ n[b] + d[b]) < threshold)
 
 
 def remove_table(cloud: SceneCloud, params: SegmentParams | None = None) -> tuple[SceneCloud, np.ndarray | None]:
