@@ -100,3 +100,16 @@ motion_planner:
       max_grasp_candidates: 4            # feasible grasps ranked (IK + collision-free at grasp and pre-grasp)
       max_grasp_attempts: 24             # candidates tried at most (bounds the time to say no_grasp)
       ik_seeds: 8
+
+pose_estimator:
+  ros__parameters:
+    checkpoint: ""                        # "" = the shipped m2s_ros/assets/models/pose_ours.pt
+    device: cpu
+    threads: 1
+    mesh_points: 2048
+
+assembly_executive:
+  ros__parameters:
+    job: stool                            # config/jobs/<job>.yaml, or a path; re-read at every /assemble
+    run_root: ""                          # "" = runs/jobs
+    cell_backend: sim                     # sim | hardware (hardware: an operator confirms each insertion)

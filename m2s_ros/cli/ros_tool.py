@@ -63,10 +63,21 @@ class _Tool:
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
 
+    def _graph_size(self) -> tuple[int, int, int]:
+        return (len(self.node.get_node_names_and_namespaces()), len(self.node.get_topic_names_and_types()),
+                len(self.node.get_service_names_and_types()))
+
     def discover(self) -> None:
-        end = time.monotonic() + DISCOVERY_WAIT_S
-        while time.monotonic() < end:
+        """Let discovery run: at least DISCOVERY_WAIT_S, then until the graph stops growing (at most 4x that)."""
+        start = time.monotonic()
+        last, stable_since = self._graph_size(), time.monotonic()
+        while time.monotonic() - start < 4 * DISCOVERY_WAIT_S:
             self.executor.spin_once(timeout_sec=0.1)
+            size = self._graph_size()
+            if size != last:
+                last, stable_since = size, time.monotonic()
+            elif time.monotonic() - start >= DISCOVERY_WAIT_S and time.monotonic() - stable_since >= 1.0:
+                break
 
     def topic_type(self, topic: str) -> str:
         for _ in range(3):

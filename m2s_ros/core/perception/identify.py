@@ -44,10 +44,14 @@ class IdentifyParams:
     voxel_coarse_m: float = 0.010
     voxel_fine_m: float = 0.004
     inlier_m: float = 0.007  # a scene point within this of the posed model is explained by it
-    remove_m: float = 0.012  # points this close to an accepted part are consumed by it
+    remove_m: float = 0.012  # points this close to an accepted part (and in its box) are consumed by it
+    remove_outside_m: float = 0.005  # ... outside its box, only this close
     depth_tol_m: float = 0.012  # render-and-compare tolerance
     image_scale: int = 2  # render-and-compare at 1/scale resolution
     max_table_penetration_m: float = 0.015  # below the table top (z = 0) by more: impossible pose
+    float_gap_m: tuple[float, float] = (0.004, 0.016)  # lowest point this far off the table (below the second
+    # value: not resting on another part) makes a pose implausible ...
+    float_penalty: float = 0.3  # ... costing up to this share of its score
     max_violation: float = 0.12  # reject a pose if this share of its projected pixels sees through it
     min_inliers: int = 80
     min_inlier_ratio: float = 0.25  # explained share of the candidate points near the model
@@ -55,6 +59,7 @@ class IdentifyParams:
     min_unknown_extent_m: float = 0.02
     max_rest_height_m: float = 0.15  # a candidate whose lowest point is higher is not resting on the table (a
     # gripper, an arm link, a held part): reported as unknown, not registered
+    always_top_faces: bool = True
     global_registration: str = "auto"  # "auto" (when PCA hypotheses fail), "always", "never"
     ransac_iterations: int = 20000
     max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
@@ -336,7 +341,9 @@ class Identifier:
                                  if h.violation_frac <= p.max_violation), default=0.0)
                     want_global = p.global_registration == "always" or (p.global_registration == "auto"
                                                                              and (ratio < 0.8 or second))
-                    if want_global and c.index not in global_done:
+                    # top faces are cheap and find side-by-side sticks that the cluster's principal axes cannot:
+                    # tried on every cluster (a leg straddling two sticks would otherwise "explain" them)
+                    if (want_global or p.always_top_faces) and c.index not in global_done:
                         global_done.add(c.index)
                         for key in [kk for kk in fine if kk[0] == c.index]:
                             del fine[key]  # new coarse poses: refine again
@@ -347,7 +354,7 @@ class Identifier:
                             coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                         # feature matching (the slowest step) only where no top face gives a pose that the image
                         # confirms; once that part is taken, what is left of the cluster gets its own chance
-                        if p.global_registration == "always" or not any(
+                        if want_global and p.global_registration == "always" or want_global and not any(
                                 self._convincing(h) for cm in live for h in coarse[(c.index, cm.index)][:2]):
                             scene_f = (cloud, _fpfh(cloud, p.voxel_coarse_m))
                             for cm in live:
@@ -393,8 +400,13 @@ class Identifier:
                 pts = c.points[idx]
                 if c.index != ci and (np.any(pts.min(0) > hi) or np.any(pts.max(0) < lo)):
                     continue
-                dist = _surface_distance(cm_k, transform_points(invert(h.T_world_canon), pts))
-                consumed = idx[dist < p.remove_m]
+                q = transform_points(invert(h.T_world_canon), pts)
+                dist = _surface_distance(cm_k, q)
+                # the wide removal radius (edge noise) only inside the part's box: a stick lying a few mm beside it
+                # keeps its near edge
+                lo_c, hi_c = cm_k.rep.canon_points.min(0) - 0.004, cm_k.rep.canon_points.max(0) + 0.004
+                in_box = np.all((q >= lo_c) & (q <= hi_c), axis=1)
+                consumed = idx[(dist < p.remove_m) & in_box | (dist < p.remove_outside_m)]
                 if c.index != ci and len(consumed) < 10:
                     continue
                 pix.append(c.pix[idx[dist < p.inlier_m]])
@@ -621,6 +633,13 @@ class Identifier:
         pixel_area = (zmed * scale / obs.K[0, 0]) ** 2
         per_point = point_area if point_area is not None else (zmed / obs.K[0, 0]) ** 2
         score = soft - 2.0 * viol * pixel_area / max(per_point, 1e-12)
+        # a part rests on the table or on something at least a board thick: its lowest point a few mm above the
+        # table (a thin stick floating in a thicker leg's cloud) or below it (the leg sunk into a stick's cloud)
+        # is a pose no part takes, though each fits the visible surfaces within the tolerance
+        z_low = float(model_world[:, 2].min())
+        if z_low < p.float_gap_m[1]:
+            bad = float(np.clip((abs(z_low) - p.float_gap_m[0]) / p.float_gap_m[0], 0.0, 1.0))
+            score -= p.float_penalty * bad * soft
         return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near, len(pts))
 
     # -- instances and labels -------------------------------------------------------------------------------

@@ -107,7 +107,13 @@ def body_from_spec(spec: dict[str, Any], base_dir: str | Path | None = None, see
         poses.append(pose_from_json(m["pose"]) if m.get("pose") else np.eye(4))
         paths.append(str(path))
     # seed from the geometry so equal meshes sample the same way in every process
-    h = int(hashlib.sha1("|".join(paths).encode()).hexdigest()[:8], 16)
+    # (not from the paths: the same part written to another folder must give the same model, run to run)
+    sha = hashlib.sha1()
+    for m, T in zip(meshes, poses):
+        sha.update(np.round(np.asarray(m.vertices, float), 6).tobytes())
+        sha.update(np.asarray(m.faces, np.int64).tobytes())
+        sha.update(np.round(np.asarray(T, float), 6).tobytes())
+    h = int(sha.hexdigest()[:8], 16)
     pts, nrm, area = sample_surface(meshes, poses, SAMPLE_SPACING_M, seed + h % 1000)
     verts = np.concatenate([transform_points(T, np.asarray(m.vertices)) for m, T in zip(meshes, poses)])
     T_bc = box_frame(verts)
