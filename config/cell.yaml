@@ -102,14 +102,10 @@ motion_planner:
       ik_seeds: 8
 
 pose_estimator:
-  ros__parameters:
-    checkpoint: ""                        # "" = the shipped m2s_ros/assets/models/pose_ours.pt
+  ros__parameters:                        # checkpoint: -p checkpoint:=<file> (default the shipped pose_ours.pt)
     device: cpu
     threads: 1
     mesh_points: 2048
 
-assembly_executive:
-  ros__parameters:
-    job: stool                            # config/jobs/<job>.yaml, or a path; re-read at every /assemble
-    run_root: ""                          # "" = runs/jobs
-    cell_backend: sim                     # sim | hardware (hardware: an operator confirms each insertion)
+# assembly_executive parameters (defaults in code; set with -p or `m2s param set`): job (stool), run_root
+# (runs/jobs), cell_backend (sim | hardware). Not listed here: a node section in this file would win over -p.

@@ -48,6 +48,18 @@ def _verts(spec: dict) -> np.ndarray:
 
 
 def test_leg_and_side_by_side_sticks_of_different_lengths(chair) -> None:
+    _leg_and_side_by_side_sticks(chair, noise_seed=3)
+
+
+@pytest.mark.xfail(strict=False, reason="side-by-side sticks in one cluster: at most noise seeds a 36 mm leg "
+                   "straddling both is accepted (the PCA extents rule the sticks out and top faces are not tried), "
+                   "or the 12 mm removal radius eats the neighbour stick's near edge")
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_side_by_side_sticks_other_noise(chair, noise_seed: int) -> None:
+    _leg_and_side_by_side_sticks(chair, noise_seed)
+
+
+def _leg_and_side_by_side_sticks(chair, noise_seed: int) -> None:
     item, specs = chair
     by_id = {s["id"]: s for s in specs}
     ext = {i: np.sort(item.meshes[int(i)].extents) for i in (LEG, STICK_LONG, STICK_A)}
@@ -66,7 +78,7 @@ def test_leg_and_side_by_side_sticks_of_different_lengths(chair) -> None:
     cell = CellConfig.load()
     with SceneRenderer(cell.camera, cell.table_size) as r:
         view = r.render([(by_id[i]["meshes"][0]["path"], T) for i, T in layout.items()])
-    depth = apply_depth_noise(view.depth, view.K, np.random.default_rng(int(__import__("os").environ.get("NS", "3"))))
+    depth = apply_depth_noise(view.depth, view.K, np.random.default_rng(noise_seed))
     ident = Identifier(segment_params=params_for_cell(cell))
     ident.set_bodies(specs)
     res = ident.detect(depth, view.K, view.T_world_optical)

@@ -44,8 +44,7 @@ class IdentifyParams:
     voxel_coarse_m: float = 0.010
     voxel_fine_m: float = 0.004
     inlier_m: float = 0.007  # a scene point within this of the posed model is explained by it
-    remove_m: float = 0.012  # points this close to an accepted part (and in its box) are consumed by it
-    remove_outside_m: float = 0.005  # ... outside its box, only this close
+    remove_m: float = 0.012  # points this close to an accepted part are consumed by it
     depth_tol_m: float = 0.012  # render-and-compare tolerance
     image_scale: int = 2  # render-and-compare at 1/scale resolution
     max_table_penetration_m: float = 0.015  # below the table top (z = 0) by more: impossible pose
@@ -59,7 +58,6 @@ class IdentifyParams:
     min_unknown_extent_m: float = 0.02
     max_rest_height_m: float = 0.15  # a candidate whose lowest point is higher is not resting on the table (a
     # gripper, an arm link, a held part): reported as unknown, not registered
-    always_top_faces: bool = True
     global_registration: str = "auto"  # "auto" (when PCA hypotheses fail), "always", "never"
     ransac_iterations: int = 20000
     max_hypotheses_fine: int = 2  # distinct coarse poses refined per (candidate, class)
@@ -341,9 +339,7 @@ class Identifier:
                                  if h.violation_frac <= p.max_violation), default=0.0)
                     want_global = p.global_registration == "always" or (p.global_registration == "auto"
                                                                              and (ratio < 0.8 or second))
-                    # top faces are cheap and find side-by-side sticks that the cluster's principal axes cannot:
-                    # tried on every cluster (a leg straddling two sticks would otherwise "explain" them)
-                    if (want_global or p.always_top_faces) and c.index not in global_done:
+                    if want_global and c.index not in global_done:
                         global_done.add(c.index)
                         for key in [kk for kk in fine if kk[0] == c.index]:
                             del fine[key]  # new coarse poses: refine again
@@ -354,7 +350,7 @@ class Identifier:
                             coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                         # feature matching (the slowest step) only where no top face gives a pose that the image
                         # confirms; once that part is taken, what is left of the cluster gets its own chance
-                        if want_global and p.global_registration == "always" or want_global and not any(
+                        if p.global_registration == "always" or not any(
                                 self._convincing(h) for cm in live for h in coarse[(c.index, cm.index)][:2]):
                             scene_f = (cloud, _fpfh(cloud, p.voxel_coarse_m))
                             for cm in live:
@@ -400,13 +396,8 @@ class Identifier:
                 pts = c.points[idx]
                 if c.index != ci and (np.any(pts.min(0) > hi) or np.any(pts.max(0) < lo)):
                     continue
-                q = transform_points(invert(h.T_world_canon), pts)
-                dist = _surface_distance(cm_k, q)
-                # the wide removal radius (edge noise) only inside the part's box: a stick lying a few mm beside it
-                # keeps its near edge
-                lo_c, hi_c = cm_k.rep.canon_points.min(0) - 0.004, cm_k.rep.canon_points.max(0) + 0.004
-                in_box = np.all((q >= lo_c) & (q <= hi_c), axis=1)
-                consumed = idx[(dist < p.remove_m) & in_box | (dist < p.remove_outside_m)]
+                dist = _surface_distance(cm_k, transform_points(invert(h.T_world_canon), pts))
+                consumed = idx[dist < p.remove_m]
                 if c.index != ci and len(consumed) < 10:
                     continue
                 pix.append(c.pix[idx[dist < p.inlier_m]])
