@@ -67,6 +67,24 @@ def pose_from_json(d: dict[str, Any]) -> np.ndarray:
     return make_pose(p, q / n)
 
 
+def _axis_rotations() -> list[np.ndarray]:
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            for i, (j, sg) in enumerate(zip(perm, signs)):
+                R[i, j] = sg
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return out
+
+
+# The 24 proper rotations that permute and flip the coordinate axes (the cube's rotation group).
+AXIS_ROTATIONS: list[np.ndarray] = _axis_rotations()
+
+
 def rotation_geodesic(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Geodesic angle (radians) between two rotation matrices."""
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0

@@ -13,7 +13,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool, Trigger
 
-from m2s_ros.ros.framework import JSON_SRV, QOS_DEFAULT, JsonServiceError, dumps
+from m2s_ros.ros.framework import JSON_SRV, QOS_DEFAULT, JsonServiceError, call_blocking, dumps
 
 
 def import_type(type_name: str) -> Any:
@@ -48,15 +48,7 @@ class RosClient:
     def _call(self, srv_type: Any, service: str, request: Any, timeout: float) -> Any:
         client = self.node.create_client(srv_type, service)
         try:
-            if not client.wait_for_service(timeout_sec=min(timeout, 10.0)):
-                raise JsonServiceError("unavailable", f"service {service} is not available")
-            done = threading.Event()
-            future = client.call_async(request)
-            future.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout):
-                client.remove_pending_request(future)
-                raise JsonServiceError("timeout", f"{service} did not answer within {timeout:.1f} s")
-            return future.result()
+            return call_blocking(client, service, request, timeout, wait_s=10.0)
         finally:
             self.node.destroy_client(client)
 

@@ -85,6 +85,19 @@ def dumps(payload: Any) -> str:
     return json.dumps(payload, default=_json_default, allow_nan=False)
 
 
+def call_blocking(client: Any, name: str, request: Any, timeout: float, wait_s: float = 5.0) -> Any:
+    """Call a service and wait for the answer (the client's node must be spun by another thread)."""
+    if not client.wait_for_service(timeout_sec=min(timeout, wait_s)):
+        raise JsonServiceError("unavailable", f"service {name} is not available")
+    done = threading.Event()
+    future = client.call_async(request)
+    future.add_done_callback(lambda _f: done.set())
+    if not done.wait(timeout):
+        client.remove_pending_request(future)
+        raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s")
+    return future.result()
+
+
 class JsonPublisher:
     """Publishes dicts as std_msgs/String after schema validation (the schema field is filled in)."""
 
@@ -238,15 +251,7 @@ class M2SNode(Node):
         client = clients.get((srv_type, name))
         if client is None:
             client = clients[(srv_type, name)] = self.create_client(srv_type, name, callback_group=self.cb_group)
-        if not client.wait_for_service(timeout_sec=min(timeout, 5.0)):
-            raise JsonServiceError("unavailable", f"service {name} is not available")
-        done = threading.Event()
-        future = client.call_async(request)
-        future.add_done_callback(lambda _f: done.set())
-        if not done.wait(timeout):
-            client.remove_pending_request(future)
-            raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s")
-        return future.result()
+        return call_blocking(client, name, request, timeout)
 
     def close(self) -> None:
         """Override to release resources (called once on shutdown, before destroy_node)."""

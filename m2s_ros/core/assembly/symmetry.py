@@ -6,30 +6,14 @@ symmetry group; this tests the 24 axis-permuting rotations of its PCA frame (eno
 """
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from m2s_ros.core.geometry import AXIS_ROTATIONS as _AXIS_ROTATIONS
 from m2s_ros.core.geometry import invert, pca_canonical_frame, transform_points
 
-
-def _axis_rotations() -> list[np.ndarray]:
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1, -1), repeat=3):
-            R = np.zeros((3, 3))
-            for i, (j, s) in enumerate(zip(perm, signs)):
-                R[i, j] = s
-            if np.linalg.det(R) > 0:
-                out.append(R)
-    # identity first
-    out.sort(key=lambda R: -np.trace(R))
-    return out
-
-
-AXIS_ROTATIONS = _axis_rotations()
+AXIS_ROTATIONS = sorted(_AXIS_ROTATIONS, key=lambda R: -np.trace(R))  # identity first
 
 
 def symmetry_transforms(points: np.ndarray, tol: float = 0.02, spacing: float = 0.0) -> list[np.ndarray]:

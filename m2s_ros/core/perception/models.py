@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_from_json, rotation_geodesic, transform_points
+from m2s_ros.core.geometry import AXIS_ROTATIONS, invert, pca_canonical_frame, pose_from_json, rotation_geodesic, transform_points
 
 log = logging.getLogger(__name__)
 
@@ -146,22 +146,7 @@ def box_frame(vertices: np.ndarray) -> np.ndarray:
     return T
 
 
-def _cube_rotations() -> list[np.ndarray]:
-    """The 24 proper rotations that permute (and flip) the coordinate axes."""
-    import itertools
-
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1, -1), repeat=3):
-            R = np.zeros((3, 3))
-            for i, (j, sg) in enumerate(zip(perm, signs)):
-                R[i, j] = sg
-            if np.linalg.det(R) > 0:
-                out.append(R)
-    return out
-
-
-CUBE_ROTATIONS = _cube_rotations()
+CUBE_ROTATIONS = AXIS_ROTATIONS  # the 24 axis-permuting rotations (core.geometry)
 
 
 def _chamfer(a: np.ndarray, tree_b: cKDTree) -> tuple[float, float]:
