@@ -1,5 +1,6 @@
 # Ablation mean_max of the per-step pose estimator: pose_ours.yaml's data and settings, a shorter budget (docs/pose_model.md):
-# 128x128 grey drawings, 512 points per component, a light PointNet++ (64x16 / 16x16 groups), batch 16.
+# 128x128 grey drawings + x/y channels, 512 points per component, a light PointNet++ (64x16 / 16x16 groups),
+# batches of whole divisions (20 = 4 x 5 views).
 # Train: m2s-train --config config/train/pose_mean_max.yaml   (or python -m m2s_ros.core.model.train --config ...)
 name: mean_max
 seed: 0
@@ -17,19 +18,21 @@ model:
   d_model: 256
   n_layers: 3
   n_heads: 8
+  coord_channels: true        # x, y input channels (CoordConv): where a line is drawn survives the pooling
 loss: {rot: 1.0, trans: 1.0, chamfer: 1.0, point_mse: 20.0, equiv: 0.1, chamfer_points: 128, permute: true}
 train:
-  batch_size: 16
+  batch_size: 20              # whole divisions: 4 x 5 views of the same clouds (group_views)
+  group_views: true
   lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 11          # minutes of training steps on the 2-core CPU; the cosine follows this clock
+  time_budget_min: 30          # minutes of training steps on one core; the cosine follows this clock
   max_steps: null
   grad_clip: 1.0
   log_every: 20
   val_every: 500
   checkpoint_every: 250
-  threads: 1                  # measured: 2 threads on 2 shared cores stall (3-30 s per step vs 1.2 s)
+  threads: 1                  # one core each: ours and the ablations train side by side on the 2 cores
 out:
   dir: runs/train/mean_max
   export: m2s_ros/assets/models/pose_mean_max.pt

@@ -443,6 +443,7 @@ class PoseStepDataset(_TorchDataset):
             "equiv": self.data["equiv"][sl],
             "family": str(self.data["family"][i]),
             "item_id": str(self.data["item_id"][i]),
+            "cloud_rows": rows,  # shared by the views of one division: the trainer batches them together
         }
 
     def __getitem__(self, i: int) -> dict[str, Any]:

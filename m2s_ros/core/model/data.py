@@ -3,8 +3,8 @@
 Samples follow the dataset contract (docs/CONTRACTS.md): `image` uint8 (S, S) line drawing, `points` float32
 (C, N, 3) canonical clouds, `T_cam_canon` (C, 4, 4), `T_mesh_canon` (C, 4, 4), `equiv` int64 (C,), `family`,
 `item_id`. On 2 CPU cores a data-loader with workers only costs: the whole split is kept in memory, images already
-resized to the model's size and clouds already subsampled (with a per-sample seeded choice of points, which does
-not change under rigid motion), and batches are cut from that.
+resized to the model's size and clouds already subsampled (a seeded choice of points per dataset cloud, shared by
+the views of a division; it does not change under rigid motion), and batches are cut from that.
 """
 from __future__ import annotations
 
@@ -101,14 +101,18 @@ class StepSample:
     family: str
     item_id: str
     sym: torch.Tensor | None = None  # (C, 4) bool: PCA sign flips that map each cloud onto itself
+    cloud_ids: torch.Tensor | None = None  # (C,) int64 dataset cloud rows: equal ids hold identical `points`
 
 
 def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: int,
-                   sym_cache: dict[bytes, np.ndarray] | None = None) -> StepSample:
+                   sym_cache: dict[bytes, np.ndarray] | None = None,
+                   point_cache: dict[int, torch.Tensor] | None = None, cloud_seed: int = 0) -> StepSample:
     """One dataset sample (contract dict) -> a StepSample ready for batching.
 
     sym_cache: symmetry flags by cloud bytes; the dataset shares clouds between a division's cameras, so this
-    computes them once per division."""
+    computes them once per division. With `raw["cloud_rows"]` (the dataset's cloud row per component) and a
+    point_cache, each cloud is subsampled once (seeded by `cloud_seed` and its row) and shared by every view of the
+    division, so a batch of those views encodes each cloud once."""
     def arr(v: Any) -> np.ndarray:
         return v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
 
@@ -123,11 +127,24 @@ def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: in
             if sym_cache is not None:
                 sym_cache[key] = flags
         syms.append(flags)
-    pts = subsample_points(raw_pts, n_points, rng)
+    rows = raw.get("cloud_rows")
+    if rows is not None and point_cache is not None:
+        subs = []
+        for r, cloud in zip(np.asarray(rows, np.int64).tolist(), raw_pts):
+            if r not in point_cache:
+                sub = subsample_points(cloud[None], n_points, np.random.default_rng([cloud_seed, r]))[0]
+                point_cache[r] = torch.from_numpy(sub)
+            subs.append(point_cache[r])
+        points = torch.stack(subs)
+        cloud_ids = torch.as_tensor(np.asarray(rows, np.int64))
+    else:
+        points = torch.from_numpy(subsample_points(raw_pts, n_points, rng))
+        cloud_ids = None
     return StepSample(
+        cloud_ids=cloud_ids,
         sym=torch.from_numpy(np.stack(syms)),
         image=prepare_image(arr(raw["image"]), image_size).to(torch.float16),
-        points=torch.from_numpy(pts),
+        points=points,
         T_cam_canon=torch.from_numpy(arr(raw["T_cam_canon"]).astype(np.float32)),
         equiv=torch.from_numpy(arr(raw["equiv"]).astype(np.int64)),
         family=str(raw.get("family", "unknown")),
@@ -146,6 +163,8 @@ def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
     mask = torch.zeros(B, C, dtype=torch.bool)
     sym = torch.zeros(B, C, len(FLIPS), dtype=torch.bool)
     sym[..., 0] = True
+    # -1 - slot for padding and for samples without dataset rows: never equal to another sample's cloud
+    cloud_ids = -1 - torch.arange(B * C).reshape(B, C)
     for b, s in enumerate(samples):
         c = len(s.equiv)
         if s.sym is not None:
@@ -154,11 +173,13 @@ def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
         T[b, :c] = s.T_cam_canon
         equiv[b, :c] = s.equiv
         mask[b, :c] = True
+        if s.cloud_ids is not None:
+            cloud_ids[b, :c] = s.cloud_ids
     # padded slots get unique negative ids so they never count as equivalent to anything
     pad_ids = -1 - torch.arange(C).expand(B, C)
     equiv = torch.where(mask, equiv, pad_ids)
     return {"image": torch.stack([s.image for s in samples]).float(), "points": points, "T_cam_canon": T,
-            "equiv": equiv, "mask": mask, "sym": sym, "family": [s.family for s in samples],
+            "equiv": equiv, "mask": mask, "sym": sym, "cloud_ids": cloud_ids, "family": [s.family for s in samples],
             "item_id": [s.item_id for s in samples]}
 
 
@@ -183,7 +204,8 @@ def load_split(root: str | Path, split: str, image_size: int, n_points: int, see
         cache = {np.ascontiguousarray(data["clouds"][r], dtype=np.float32).tobytes(): f for r, f in zip(rows, flags)}
         log.info("symmetry flags of %d clouds in %.0f s", len(rows), time.perf_counter() - t0)
     get = getattr(ds, "sample_numpy", ds.__getitem__)  # numpy access skips a torch round trip when offered
-    out = [to_step_sample(get(i), image_size, n_points, seed * 1_000_003 + i, cache) for i in order]
+    points: dict[int, torch.Tensor] = {}
+    out = [to_step_sample(get(i), image_size, n_points, seed * 1_000_003 + i, cache, points, seed) for i in order]
     log.info("loaded %d %s samples from %s", len(out), split, root)
     return out
 

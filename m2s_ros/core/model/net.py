@@ -49,6 +49,9 @@ class ModelConfig:
     dropout: float = 0.0
     head_hidden: tuple[int, int] = (256, 128)
     max_instances: int = 16            # instance embeddings within an equivalence group
+    # two extra input channels holding the pixel's x and y in [-1, 1] (CoordConv, Liu et al. 2018): global
+    # mean-max pooling keeps little of where a line is drawn unless the features know their position
+    coord_channels: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -92,6 +95,15 @@ def instance_rank(equiv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (same & earlier).sum(-1)
 
 
+def add_coord_channels(image: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) -> (B, 3, H, W): the drawing, then each pixel's x and y in [-1, 1]."""
+    B, _, H, W = image.shape
+    ys = torch.linspace(-1.0, 1.0, H, dtype=image.dtype, device=image.device)
+    xs = torch.linspace(-1.0, 1.0, W, dtype=image.dtype, device=image.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.cat([image, gx.expand(B, 1, H, W), gy.expand(B, 1, H, W)], dim=1)
+
+
 def _mlp(widths: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
@@ -111,7 +123,7 @@ class PoseNet(nn.Module):
         d = cfg.d_model
         self.uses_image = cfg.variant != "no_image"
         if self.uses_image:
-            self.image_encoder = ImageEncoder(1, cfg.width_mult, cfg.aspp_channels, cfg.aspp_rates, d,
+            self.image_encoder = ImageEncoder(3 if cfg.coord_channels else 1, cfg.width_mult, cfg.aspp_channels, cfg.aspp_rates, d,
                                               cfg.output_stride)
             # channels-last convolutions: measured about 25% faster on this CPU
             self.image_encoder.to(memory_format=torch.channels_last)
@@ -136,16 +148,29 @@ class PoseNet(nn.Module):
             last.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
 
     def forward(self, image: torch.Tensor | None, points: torch.Tensor, mask: torch.Tensor,
-                equiv: torch.Tensor) -> dict[str, torch.Tensor]:
+                equiv: torch.Tensor, cloud_ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """cloud_ids (B, C): components with equal ids carry identical clouds (the views of one division); each
+        such cloud is encoded once."""
         B, C, N, _ = points.shape
         mask = mask.bool()
         # encode only the valid clouds: padded ones would pollute normalisation and cost time
         comp = points.new_zeros(B, C, self.cfg.d_model)
-        comp[mask] = self.point_encoder(points[mask])
+        valid = points[mask]
+        if cloud_ids is not None:
+            uniq, inverse = torch.unique(cloud_ids[mask], return_inverse=True)
+            first = torch.full((len(uniq),), len(inverse), dtype=torch.long, device=points.device)
+            first.scatter_reduce_(0, inverse, torch.arange(len(inverse), device=points.device), reduce="amin")
+            comp[mask] = self.point_encoder(valid[first])[inverse]
+        else:
+            comp[mask] = self.point_encoder(valid)
         rank = instance_rank(equiv, mask).clamp(max=self.cfg.max_instances - 1)
         comp = comp + self.instance_embedding(rank) * mask[..., None]
 
-        img = self.image_encoder(image.contiguous(memory_format=torch.channels_last)) if self.uses_image else None
+        img = None
+        if self.uses_image:
+            if self.cfg.coord_channels:
+                image = add_coord_channels(image)
+            img = self.image_encoder(image.contiguous(memory_format=torch.channels_last))
         if self.cfg.variant == "mean_max":
             m = mask[..., None].to(comp.dtype)
             mean = (comp * m).sum(1) / m.sum(1).clamp(min=1.0)

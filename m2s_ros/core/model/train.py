@@ -41,7 +41,8 @@ DEFAULTS: dict[str, Any] = {
     "loss": {"permute": True, "symmetry": True},
     "train": {"batch_size": 16, "lr": 5.0e-4, "min_lr_fraction": 0.02, "weight_decay": 1.0e-4,
               "warmup_steps": 200, "max_steps": None, "time_budget_min": None,
-              "grad_clip": 1.0, "log_every": 20, "val_every": 500, "checkpoint_every": 250, "threads": 1},
+              "grad_clip": 1.0, "log_every": 20, "val_every": 500, "checkpoint_every": 250, "threads": 1,
+              "group_views": False, "init_from": None, "snapshots_min": []},
     "out": {"dir": "runs/train/ours", "export": None, "export_fp16": True},
 }
 
@@ -94,6 +95,43 @@ def split_val(samples: list[StepSample], fraction: float, seed: int) -> tuple[li
     return [s for s in samples if s.item_id not in val_items], [s for s in samples if s.item_id in val_items]
 
 
+def view_groups(samples: list[StepSample]) -> list[list[int]]:
+    """Sample indices grouped by division: samples whose components are the same dataset clouds (the views of one
+    division). Samples without cloud ids form groups of one."""
+    groups: dict[Any, list[int]] = {}
+    for i, s in enumerate(samples):
+        key = ("own", i) if s.cloud_ids is None else tuple(sorted(s.cloud_ids.tolist()))
+        groups.setdefault(key, []).append(i)
+    return list(groups.values())
+
+
+def init_from_checkpoint(model: PoseNet, path: str | Path) -> None:
+    """Start from another run's weights (the project's own checkpoints only). Tensors of equal shape are copied;
+    the image encoder's first convolution may gain input channels (coordinate channels): the old filters fill the
+    first channels and the new ones start at zero, so the network computes what it computed before."""
+    ckpt = read_checkpoint(path)
+    own = model.state_dict()
+    loaded, skipped = 0, []
+    for k, v in ckpt["state_dict"].items():
+        v = v.float() if v.is_floating_point() else v
+        if k not in own:
+            skipped.append(k)
+            continue
+        if own[k].shape == v.shape:
+            own[k] = v
+        elif own[k].dim() == 4 and v.dim() == 4 and own[k].shape[0] == v.shape[0] and own[k].shape[1] > v.shape[1] \
+                and own[k].shape[2:] == v.shape[2:]:
+            w = torch.zeros_like(own[k])
+            w[:, :v.shape[1]] = v
+            own[k] = w
+        else:
+            skipped.append(k)
+            continue
+        loaded += 1
+    model.load_state_dict(own)
+    log.info("initialised %d tensors from %s (%d skipped: %s)", loaded, path, len(skipped), skipped[:5])
+
+
 def _seed_all(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -127,6 +165,9 @@ class Trainer:
         self.rng = np.random.default_rng(cfg["seed"])
         self.order: list[int] = []
         self.last_val: dict[str, Any] = {}
+        self.groups = view_groups(train) if tc["group_views"] else None
+        if tc.get("init_from"):
+            init_from_checkpoint(self.model, tc["init_from"])
 
     # -- state -------------------------------------------------------------------------------------------------
     def meta(self) -> dict[str, Any]:
@@ -158,6 +199,15 @@ class Trainer:
     # -- training ----------------------------------------------------------------------------------------------
     def next_batch(self) -> dict[str, Any]:
         bs = self.cfg["train"]["batch_size"]
+        if self.groups is not None:
+            # whole divisions: all views of the same clouds in one batch (each cloud encoded once; only the
+            # drawing tells those samples apart, so the image pathway gets the gradient)
+            idx = []
+            while len(idx) < bs:
+                if not self.order:
+                    self.order = self.rng.permutation(len(self.groups)).tolist()
+                idx += self.groups[self.order.pop(0)]
+            return collate([self.train[i] for i in idx])
         if len(self.order) < bs:
             self.order += self.rng.permutation(len(self.train)).tolist()
         idx, self.order = self.order[:bs], self.order[bs:]
@@ -168,7 +218,7 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = lr
         image = batch["image"] if self.model.uses_image else None
-        pred = self.model(image, batch["points"], batch["mask"], batch["equiv"])
+        pred = self.model(image, batch["points"], batch["mask"], batch["equiv"], batch.get("cloud_ids"))
         loss, terms, _ = pose_loss(pred, batch["T_cam_canon"], batch["points"], batch["mask"], batch["equiv"],
                                    self.weights, permute=self.permute,
                                    sym=batch["sym"] if self.symmetry else None)
@@ -222,11 +272,13 @@ class Trainer:
             while not self.done():
                 lr = tc["lr"] * lr_factor(self.step, tc["warmup_steps"], self.progress(), tc["min_lr_fraction"])
                 t0 = time.perf_counter()
-                terms = self.train_step(self.next_batch(), lr)
+                batch = self.next_batch()
+                n_batch = len(batch["family"])
+                terms = self.train_step(batch, lr)
                 self.train_time_s += time.perf_counter() - t0
                 self.wall_time_s = time.perf_counter() - wall0
                 self.step += 1
-                self.samples_seen += tc["batch_size"]
+                self.samples_seen += n_batch
                 bar.update(1)
                 if self.step % tc["log_every"] == 0 or self.step == 1:
                     rec = {"step": self.step, "samples": self.samples_seen, "train_time_s": round(self.train_time_s, 1),
@@ -241,6 +293,11 @@ class Trainer:
                         write({"step": self.step, "train_time_s": round(self.train_time_s, 1), "val": m})
                 if tc["checkpoint_every"] and self.step % tc["checkpoint_every"] == 0:
                     self.save()
+                for minutes in tc["snapshots_min"] or []:
+                    snap = self.out_dir / f"snapshot_{int(minutes)}min.pt"
+                    if self.train_time_s >= 60.0 * float(minutes) and not snap.exists():
+                        # a copy at a fixed training time, for comparisons at equal budget
+                        save_checkpoint(snap, self.model, self.cfg, self.meta())
             if self.last_val.get("step") != self.step:
                 m = self.validate()
                 if m:
