@@ -181,3 +181,76 @@ def test_cancel_stops_before_the_next_phase(tmp_path):
     summary = _runner(tmp_path, cell, cancel=cancel).run()
     assert summary["steps_done"] == 0 and summary["failed"]["status"] == "cancelled"
     assert not cell.calls
+
+
+def test_identical_parts_take_the_slot_on_their_own_side(tmp_path):
+    """Two identical legs joined in one step, each lying on the side of the other's slot: they trade slots (the same
+    item results) instead of crossing the table."""
+    meshes = _stool()
+    graph = {"steps": [{"id": 0, "children": [[0], [1], [2]]}], "equivalence": [[1, 2, 3]]}
+    cell = FakeCell(meshes)
+    cell.world["p0"] = np.eye(4)  # the seat where the item frame puts it
+    # leg 1's slot is at x = +0.15, leg 2's at x = -0.15; put each on the other side of the table
+    cell.world["p1"] = make_pose((-0.5 - 0.15, -0.15, 0.0))
+    cell.world["p2"] = make_pose((0.5 + 0.15, -0.15, 0.0))
+    for pose_source in ("ground_truth", "model"):
+        cell.calls.clear()
+        world = {k: v.copy() for k, v in cell.world.items()}
+        images = {0: tmp_path / "m0.png"}
+        images[0].write_bytes(b"png")
+        r = AssemblyRunner(port=cell, record=RunRecord(tmp_path / f"run_{pose_source}"), meshes=meshes, graph=graph,
+                           manual_images=images, arms=["left_arm", "right_arm"], points_per_component=512,
+                           pose_source=pose_source)
+        placed = {}
+        original = cell.place
+
+        def place(arm, body, T, original=original):
+            placed[body.id] = transform_points(T, meshes[int(body.id[1:])].centroid[None])[0]
+            original(arm, body, T)
+
+        cell.place = place
+        summary = r.run()
+        cell.place = original
+        assert summary["steps_done"] == 1, summary
+        # same item: the two slots are filled; each leg travelled to the slot on its own side
+        slots = sorted(np.round([meshes[1].centroid[:2], meshes[2].centroid[:2]], 3).tolist())
+        assert sorted(np.round([placed["p1"][:2], placed["p2"][:2]], 3).tolist()) == slots, pose_source
+        assert placed["p1"][0] < 0 < placed["p2"][0], pose_source
+        cell.world = world
+
+
+def test_crash_inside_a_step_resumes_with_the_parts_already_fastened(tmp_path):
+    """A crash after the first of a step's two legs was fastened: the restarted runner finds that leg inside the
+    seat's body and places only the other one."""
+    graph = {"steps": [{"id": 0, "children": [[0], [1], [2]]}, {"id": 1, "children": [[0, 1, 2], [3]]}],
+             "equivalence": [[1, 2, 3]]}
+    images = {s["id"]: tmp_path / f"m{s['id']}.png" for s in graph["steps"]}
+    for p in images.values():
+        p.write_bytes(b"png")
+
+    def runner(cell):
+        return AssemblyRunner(port=cell, record=RunRecord(tmp_path / "run"), meshes=_stool(), graph=graph,
+                              manual_images=images, arms=["left_arm", "right_arm"], points_per_component=512,
+                              pose_source="ground_truth")
+
+    cell = FakeCell(_stool())
+    original_pick, picks = cell.pick, []
+
+    def crashing_pick(arm, body):
+        picks.append(body.id)
+        if len(picks) == 2:
+            raise RuntimeError("the executive died")
+        original_pick(arm, body)
+
+    cell.pick = crashing_pick
+    with pytest.raises(RuntimeError):
+        runner(cell).run()
+    first = picks[0]
+    state = RunRecord(tmp_path / "run").load_state()
+    assert not state["ended"] and sorted(next(b for b in state["bodies"] if b["id"] == "p0")["parts"]) == sorted([0, int(first[1:])])
+    cell.pick = original_pick
+    cell.calls.clear()
+    summary = runner(cell).run()
+    assert summary["steps_done"] == 2 and summary["failed"] is None
+    assert first not in {c.split()[-1] for c in cell.calls if c.startswith("pick")}
+    assert RunRecord(tmp_path / "run").load_state()["ended"]

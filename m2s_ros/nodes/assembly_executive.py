@@ -441,13 +441,14 @@ class AssemblyExecutive(M2SNode):
 
     # -- the job ---------------------------------------------------------------------------------------------------------
     def _record_for(self, job: Job) -> tuple[RunRecord, bool]:
-        """The unfinished run of this job (resume), or a new run folder."""
+        """The run of this job that a crash cut short (resume), or a new run folder. A run that ended, done or
+        failed with its reason, is not resumed: the next `/assemble` starts afresh."""
         root = self.run_root / job.name
         current = root / "current.txt"
         if current.exists():
             rec = RunRecord(Path(current.read_text().strip()))
             state = rec.load_state()
-            if state and not state.get("complete"):
+            if state and not state.get("complete") and not state.get("ended"):
                 return rec, True
         rec = RunRecord(root / time.strftime("%Y%m%d-%H%M%S"))
         root.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from m2s_ros.core.assembly.alignment import ComponentEstimate, choose_base, pose_error, world_targets
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.symmetry import mesh_symmetries
-from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json, transform_points
+from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_from_json, pose_to_json, transform_points
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +112,8 @@ class AssemblyRunner:
         self.results: list[dict[str, Any]] = list(state.get("results", []))
         self._symmetry_cache: dict[tuple, list[np.ndarray]] = {}
         self._point_cache: dict[int, np.ndarray] = {}
+        self._canonical_cache: dict[int, np.ndarray] = {}
+        self.ended = False
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -119,6 +121,8 @@ class AssemblyRunner:
             "done_steps": self.done, "bodies": [b.to_json() for b in self.bodies.values()],
             "fixed": sorted(self.fixed), "results": self.results,
             "complete": len(self.done) == len(self.steps),
+            # the run returned (done or failed with a reason): only a run cut short by a crash is resumed
+            "ended": self.ended,
         })
 
     def _body_of(self, parts: list[int]) -> Body:
@@ -127,6 +131,19 @@ class AssemblyRunner:
                 return b
         raise StepFailure("graph_mismatch", f"no body holds exactly parts {parts}; bodies: "
                           f"{[b.parts for b in self.bodies.values()]}")
+
+    def _step_bodies(self, components: list[list[int]]) -> list[Body]:
+        """The bodies a step joins. A step cut short after some of its parts were fastened (a crash) finds those
+        parts already inside another component's body: the step goes on with the bodies that hold its parts, as
+        long as they hold exactly the step's parts."""
+        try:
+            return [self._body_of(c) for c in components]
+        except StepFailure:
+            wanted = sorted(p for c in components for p in c)
+            holders = {b.id: b for b in self.bodies.values() for c in components if set(c) <= set(b.parts)}
+            if sorted(p for b in holders.values() for p in b.parts) != wanted:
+                raise
+            return list(holders.values())
 
     def _check_cancel(self) -> None:
         if self.cancel.is_set():
@@ -189,6 +206,7 @@ class AssemblyRunner:
             except ValueError as e:
                 raise StepFailure("estimate_invalid", str(e)) from e
             targets[base.id] = poses[base.id]
+            targets, _ = self.assign_identical(comps, base, targets, poses)
             lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
             if lowest > best_depth + 1e-6:
                 best, best_depth = targets, lowest
@@ -215,12 +233,51 @@ class AssemblyRunner:
                 assembled = np.concatenate([transform_points(T_item, self._points(q)) for q in base.parts])
                 fit = float(np.mean(tree.query(assembled)[0]))
                 targets = {c.id: T_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
+                targets, travel = self.assign_identical(comps, base, targets, poses)
                 lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
-                key = (fit > tol, -min(lowest, 0.0), fit)  # fits the real base first, then above the table
+                # fits the real base first, then above the table, then the least travel (symmetric variants of the
+                # base fit equally well: the one that brings each slot to the side its part lies on)
+                key = (fit > tol, round(-min(lowest, 0.0), 3), round(travel, 3), fit)
                 if best_key is None or key < best_key:
                     best, best_key = targets, key
         best[base.id] = poses[base.id]
         return best
+
+    def assign_identical(self, comps: list[Body], base: Body, targets: dict[str, np.ndarray],
+                         poses: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
+        """Identical movers may trade targets (the result is the same item): each class is assigned by the
+        Hungarian method on the horizontal travel from where each part lies to each slot, so a part takes the free
+        slot on its own side of the table rather than one only the far arm could reach. Returns the targets and
+        the total travel of all movers (m)."""
+        from scipy.optimize import linear_sum_assignment
+
+        out = dict(targets)
+        movers = {c.id: c for c in comps if c.id != base.id}
+        for group in self._component_equivalence(comps):
+            ids = [i for i in group if i in movers]
+            if len(ids) < 2:
+                continue
+            parts = {i: movers[i].parts[0] for i in ids}
+            here = np.array([self._centre(parts[i], poses[i]) for i in ids])
+            slots = np.array([self._centre(parts[j], targets[j]) for j in ids])
+            cost = np.linalg.norm(here[:, None, :2] - slots[None, :, :2], axis=-1)
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows, cols):
+                i, j = ids[r], ids[c]
+                # part i in part j's slot: map i's shape onto j's through their shared canonical frame
+                out[i] = targets[j] @ self._canonical(parts[j]) @ invert(self._canonical(parts[i]))
+        travel = sum(float(np.linalg.norm(self._centre(movers[i].parts[0], poses[i])[:2]
+                                          - self._centre(movers[i].parts[0], out[i])[:2]))
+                     for i in movers if len(movers[i].parts) == 1)
+        return out, travel
+
+    def _centre(self, part: int, T_world_part: np.ndarray) -> np.ndarray:
+        return transform_points(T_world_part, self.meshes[part].centroid[None])[0]
+
+    def _canonical(self, part: int) -> np.ndarray:
+        if part not in self._canonical_cache:
+            self._canonical_cache[part] = pca_canonical_frame(np.asarray(self.meshes[part].vertices))
+        return self._canonical_cache[part]
 
     def _points(self, part: int, n: int = 1024) -> np.ndarray:
         if part not in self._point_cache:
@@ -250,11 +307,13 @@ class AssemblyRunner:
 
     # -- the job --------------------------------------------------------------------------------------------------
     def _merge(self, c: Body, base: Body, T_base_c: np.ndarray) -> None:
-        """`c` joins `base`: the new body keeps the base's frame; members keep their pose relative to it."""
+        """`c` joins `base`: the new body keeps the base's frame; members keep their pose relative to it. Saved at
+        once: a fastened part is final, and a crash later in the step must not pick it again."""
         for p in c.parts:
             base.offsets[p] = T_base_c @ c.offsets[p]
         base.parts = sorted(base.parts + c.parts)
         del self.bodies[c.id]
+        self._save()
 
     def _insert_and_verify(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray,
                            T_world_base: np.ndarray) -> None:
@@ -339,6 +398,8 @@ class AssemblyRunner:
                 self.progress(len(self.done), total, "failed", f"step {step.index} failed: {failed['reason']}")
                 break
         done = len(self.done)
+        self.ended = True
+        self._save()
         summary = {"steps_done": done, "steps_total": total, "failed": failed}
         self.record.event("run_end", **summary)
         self.progress(done, total, "finished" if done == total else "stopped", f"{done} of {total} steps done")
@@ -347,7 +408,7 @@ class AssemblyRunner:
     def run_step(self, step: StepSpec, total: int) -> None:
         k = step.index
         self.progress(k - 1, total, "perceive", f"step {k}: locating components {step.components}")
-        comps = [self._body_of(c) for c in step.components]
+        comps = self._step_bodies(step.components)
         poses = self.port.locate(list(self.bodies.values()))
         for c in comps:
             if c.id not in poses:
