@@ -44,6 +44,12 @@ def test_pose_eval_json_keyed_by_method_then_family(tiny_data, tmp_path, capsys)
     m = res["ours"]["all"]
     assert {"GD", "RMSE", "CD", "PA", "PA_step"} <= set(m) and 0.0 <= m["PA"] <= 1.0
     assert any("1.0 min" in line for line in out)  # the table says how long each trained
+    # any other label adds a row after the paper's methods (e.g. a snapshot at the ablations' training time)
+    assert main(["--data", str(tiny_data), "--checkpoint", f"ours@1min={a}", "--checkpoint", str(a), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert list(res) == ["ours", "ours@1min"] and res["ours"] == res["ours@1min"]
+    with pytest.raises(SystemExit):
+        main(["--data", str(tiny_data), "--checkpoint", f"ours@1min={tmp_path / 'missing.pt'}"])
 
 
 def test_pose_bench_json(tmp_path, capsys):

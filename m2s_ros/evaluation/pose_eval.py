@@ -7,8 +7,8 @@ whose mean component CD < 0.01), per family and `all`, after the best assignment
 
 Without --checkpoint: the shipped models, `m2s_ros/assets/models/pose_<method>.pt` (at least `pose_ours.pt`); a
 method whose checkpoint is absent is left out. A checkpoint's method is its model variant unless given as
-METHOD=PATH. `--json`: the last line is one JSON object {method: {family: {GD, RMSE, CD, PA, PA_step}}}; training
-time and steps per method are in the table (and under `"_meta"` with --meta). `GD_sym` (extra): GD up to the PCA
+METHOD=PATH; any other label (e.g. `ours@30min=runs/train/ours/snapshot_30min.pt`) adds a row. `--json`: the
+last line is one JSON object {method: {family: {GD, RMSE, CD, PA, PA_step}}}; training time and steps per method are in the table (and under `"_meta"` with --meta). `GD_sym` (extra): GD up to the PCA
 sign flips under which the part's cloud is symmetric (the rotations that give the same shape).
 """
 from __future__ import annotations
@@ -49,7 +49,9 @@ def parse_checkpoints(specs: list[str]) -> dict[str, Path]:
     out: dict[str, Path] = {}
     for spec in specs:
         method, sep, path = spec.partition("=")
-        if sep and method in METHODS:
+        if sep and method and "/" not in method:  # a method name or any label, e.g. ours@30min
+            if not Path(path).is_file():
+                raise FileNotFoundError(f"checkpoint not found: {path}")
             out[method] = Path(path)
             continue
         p = Path(spec)
@@ -68,9 +70,8 @@ def evaluate_checkpoints(checkpoints: dict[str, Path], data: str | Path, split: 
     cache: dict[tuple[int, int], list] = {}
     results: dict[str, Any] = {}
     meta: dict[str, Any] = {}
-    for method in METHODS:
-        if method not in checkpoints:
-            continue
+    # the paper's methods first, then any other labels in the order given
+    for method in [m for m in METHODS if m in checkpoints] + [m for m in checkpoints if m not in METHODS]:
         model, ckpt = load_model(checkpoints[method])
         key = (model.cfg.image_size, model.cfg.n_points)
         if key not in cache:
