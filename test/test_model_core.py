@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from m2s_ros.core.geometry import transform_points
 from m2s_ros.core.model.checkpoint import load_model, save_checkpoint
-from m2s_ros.core.model.data import FLIPS, collate, symmetry_flips, synthetic_samples
+from m2s_ros.core.model.data import SYMMETRIES, cloud_symmetries, collate, synthetic_samples
 from m2s_ros.core.model.evaluate import aggregate, step_records
 from m2s_ros.core.model.inference import PoseEstimator
 from m2s_ros.core.model.losses import LossWeights, pose_loss
@@ -207,20 +207,48 @@ def test_symmetry_flips_detects_symmetric_parts():
     box = rng.uniform(-1, 1, size=(512, 3)) * [0.3, 0.05, 0.02]          # symmetric about all principal planes
     wedge = box.copy()
     wedge[:, 1] += 0.3 * (wedge[:, 0] + 0.3) ** 2                          # bent: only the flip about x stays
-    flags = symmetry_flips(np.stack([box, wedge]).astype(np.float32))
-    assert flags[0].all()
+    flags = cloud_symmetries(np.stack([box, wedge]).astype(np.float32))
+    assert flags[0, :4].all()  # the sign flips of the box's PCA frame
     assert flags[1, 0] and not flags[1, 1] and not flags[1, 3]
 
 
 def test_symmetry_aware_loss_accepts_flipped_target():
     b = batch_of(2, 10, (3,))
     pred = _gt_pred(b)
-    pred["R"] = pred["R"] @ torch.from_numpy(FLIPS[1])  # a 180-degree turn about the first principal axis
+    pred["R"] = pred["R"] @ torch.from_numpy(SYMMETRIES[1])  # a 180-degree turn about the first principal axis
     args = (b["T_cam_canon"], b["points"], b["mask"], b["equiv"], LossWeights(chamfer=0.0))
-    sym = torch.zeros(*b["mask"].shape, 4, dtype=torch.bool)
+    sym = torch.zeros(*b["mask"].shape, len(SYMMETRIES), dtype=torch.bool)
     sym[..., 0] = True
     plain, _, _ = pose_loss(pred, *args, sym=sym)
     sym[..., 1] = True
     aware, terms, _ = pose_loss(pred, *args, sym=sym)
     assert float(plain) > 1.0 and float(aware) == pytest.approx(0.0, abs=1e-5)
     assert aggregate(step_records(pred["R"], pred["t"], {**b, "sym": sym}))["all"]["GD_sym"] < 1e-3
+
+
+def test_sticks_are_symmetric_under_turns_about_their_long_axis_and_boards_are_not():
+    from scipy.spatial.transform import Rotation as Rot
+
+    from m2s_ros.core.geometry import canonicalize
+
+    rng = np.random.default_rng(1)
+    u = rng.uniform(0, 2 * np.pi, 512)
+    stick = np.c_[rng.uniform(-0.22, 0.22, 512), 0.017 * np.cos(u), 0.017 * np.sin(u)]   # a round leg's surface
+    board = rng.uniform(-1, 1, size=(512, 3)) * [0.2, 0.12, 0.01]
+    clouds = np.stack([canonicalize(c)[0] for c in (stick, board)]).astype(np.float32)
+    flags = cloud_symmetries(clouds)
+    turn = next(k for k, S in enumerate(SYMMETRIES) if np.allclose(S, Rot.from_euler("x", 45, degrees=True).as_matrix(), atol=1e-6))
+    assert flags[0, turn] and not flags[1, turn]
+    # the loss then accepts the turned stick as exact
+    b = batch_of(1, 4, (2,))
+    b["points"][0, 0] = torch.from_numpy(clouds[0][: b["points"].shape[2]])
+    pred = _gt_pred(b)
+    pred["R"] = pred["R"].clone()
+    pred["R"][0, 0] = pred["R"][0, 0] @ torch.from_numpy(SYMMETRIES[turn])
+    sym = torch.zeros(*b["mask"].shape, len(SYMMETRIES), dtype=torch.bool)
+    sym[..., 0] = True
+    args = (b["T_cam_canon"], b["points"], b["mask"], b["equiv"], LossWeights(chamfer=0.0))
+    plain, _, _ = pose_loss(pred, *args, sym=sym)
+    sym[0, 0] = torch.from_numpy(flags[0])
+    aware, _, _ = pose_loss(pred, *args, sym=sym)
+    assert float(plain) > 0.1 and float(aware) == pytest.approx(0.0, abs=1e-5)

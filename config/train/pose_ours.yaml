@@ -27,7 +27,7 @@ train:
   lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 90          # minutes of training steps on one core; the cosine follows this clock
+  time_budget_min: 95          # minutes of training steps on one core; the cosine follows this clock
   max_steps: null
   grad_clip: 1.0
   log_every: 20

@@ -59,33 +59,55 @@ def subsample_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np
     return out
 
 
-# the proper sign flips of a PCA frame: each maps the canonical axes onto themselves up to sign
-FLIPS = np.array([np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])], np.float32)
+def _symmetry_candidates() -> np.ndarray:
+    """(K, 3, 3) rotations of a canonical (PCA) frame that a part's cloud may be symmetric under; identity first.
+
+    The PCA axes' signs come from the third moment, which is sampling noise for a part symmetric about its
+    principal planes (most boards, legs, dowels): the 3 sign flips. The two minor axes of a stick whose
+    cross-section is near the sampling's resolution (legs, dowels; square or round) are arbitrary: turns by
+    multiples of 45 degrees about the long axis x, with or without a flip of it. Square boards: quarter turns about
+    their thin axis z."""
+    from scipy.spatial.transform import Rotation
+
+    def rot(axis: str, deg: float) -> np.ndarray:
+        return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+
+    flips = [np.diag(d).astype(float) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])]
+    cands = list(flips)
+    cands += [F @ rot("x", 45 * k) for k in range(1, 8) for F in (flips[0], flips[3])]
+    cands += [F @ rot("z", 90 * k) for k in (1, 3) for F in (flips[0], flips[1])]
+    out: list[np.ndarray] = []
+    for c in cands:
+        if not any(np.allclose(c, o, atol=1e-9) for o in out):
+            out.append(c)
+    return np.array(out, np.float32)
+
+
+SYMMETRIES = _symmetry_candidates()
 
 
 @torch.no_grad()
-def symmetry_flips(points: np.ndarray, factor: float = 4.0, chunk: int = 64, max_points: int = 256) -> np.ndarray:
-    """(C, 4) bool: which PCA sign flips map each canonical cloud (C, N, 3) onto itself.
+def cloud_symmetries(points: np.ndarray, factor: float = 4.0, chunk: int = 64, max_points: int = 256) -> np.ndarray:
+    """(C, K) bool: which of `SYMMETRIES` map each canonical cloud (C, N, 3) onto itself.
 
-    The PCA frame's axis signs come from the third moment, which is sampling noise for a part symmetric about its
-    principal planes (most boards, legs and dowels): the target rotation is then only defined up to these flips.
-    A flip counts when the Chamfer distance of the cloud to its flipped copy is within `factor` times the mean
-    squared nearest-neighbour spacing of the cloud (about twice the sampling noise of two independent samplings).
-    Clouds are thinned by a stride to at most `max_points` (a 4x saving at 512 points; every part keeps points).
+    A rotation counts when the Chamfer distance of the cloud to its rotated copy is within `factor` times the mean
+    squared nearest-neighbour spacing of the cloud (about twice the sampling noise of two independent samplings):
+    far below the accuracy threshold (CD < 0.01 m^2), so an accepted symmetric pose is the same shape for every
+    metric. Clouds are thinned by a stride to at most `max_points` (a 4x saving at 512 points).
     """
     pts = torch.as_tensor(np.asarray(points, np.float32))
     if pts.shape[1] > max_points:
         pts = pts[:, :: int(np.ceil(pts.shape[1] / max_points))]
-    flips = torch.from_numpy(FLIPS)
-    out = torch.zeros(len(pts), len(FLIPS), dtype=torch.bool)
+    rots = torch.from_numpy(SYMMETRIES)
+    out = torch.zeros(len(pts), len(SYMMETRIES), dtype=torch.bool)
     out[:, 0] = True
     for s in range(0, len(pts), chunk):
         X = pts[s:s + chunk]
         d = torch.cdist(X, X, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
         d.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
         spacing2 = d.min(-1).values.mean(-1)
-        for k in range(1, len(FLIPS)):
-            Y = X @ flips[k]
+        for k in range(1, len(SYMMETRIES)):
+            Y = X @ rots[k].T
             e = torch.cdist(X, Y, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
             cd = e.min(-1).values.mean(-1) + e.min(-2).values.mean(-1)
             out[s:s + chunk, k] = cd <= factor * spacing2
@@ -100,7 +122,7 @@ class StepSample:
     equiv: torch.Tensor          # (C,) int64
     family: str
     item_id: str
-    sym: torch.Tensor | None = None  # (C, 4) bool: PCA sign flips that map each cloud onto itself
+    sym: torch.Tensor | None = None  # (C, K) bool: which of SYMMETRIES map each cloud onto itself
     cloud_ids: torch.Tensor | None = None  # (C,) int64 dataset cloud rows: equal ids hold identical `points`
 
 
@@ -123,7 +145,7 @@ def to_step_sample(raw: dict[str, Any], image_size: int, n_points: int, seed: in
         key = cloud.tobytes()
         flags = sym_cache.get(key) if sym_cache is not None else None
         if flags is None:
-            flags = symmetry_flips(cloud[None])[0]
+            flags = cloud_symmetries(cloud[None])[0]
             if sym_cache is not None:
                 sym_cache[key] = flags
         syms.append(flags)
@@ -161,7 +183,7 @@ def collate(samples: Sequence[StepSample]) -> dict[str, Any]:
     T = torch.eye(4).repeat(B, C, 1, 1)
     equiv = torch.full((B, C), -1, dtype=torch.long)
     mask = torch.zeros(B, C, dtype=torch.bool)
-    sym = torch.zeros(B, C, len(FLIPS), dtype=torch.bool)
+    sym = torch.zeros(B, C, len(SYMMETRIES), dtype=torch.bool)
     sym[..., 0] = True
     # -1 - slot for padding and for samples without dataset rows: never equal to another sample's cloud
     cloud_ids = -1 - torch.arange(B * C).reshape(B, C)
@@ -200,7 +222,7 @@ def load_split(root: str | Path, split: str, image_size: int, n_points: int, see
         # the shards store each division's clouds once: flag them all in one batched pass
         rows = np.unique(data["comp_cloud"][: int(np.sum(data["comp_count"][:n]))])
         t0 = time.perf_counter()
-        flags = symmetry_flips(data["clouds"][rows])
+        flags = cloud_symmetries(data["clouds"][rows])
         cache = {np.ascontiguousarray(data["clouds"][r], dtype=np.float32).tobytes(): f for r, f in zip(rows, flags)}
         log.info("symmetry flags of %d clouds in %.0f s", len(rows), time.perf_counter() - t0)
     get = getattr(ds, "sample_numpy", ds.__getitem__)  # numpy access skips a torch round trip when offered

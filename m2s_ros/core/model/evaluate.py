@@ -2,7 +2,7 @@
 
 Per component, after the best assignment among equivalent components (the one that minimises the step's total
 Chamfer distance):
-- GD: geodesic rotation error (radians); GD_sym: the same up to the PCA sign flips the part is symmetric under
+- GD: geodesic rotation error (radians); GD_sym: the same up to the rotations the part's cloud is symmetric under
   (a board or a leg turned 180 degrees about a principal axis has the same shape);
 - translation error ||t - t*|| (RMSE over components is reported);
 - CD: Chamfer distance between the cloud placed by the prediction and by the target: squared distances, mean over
@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .data import StepSample, collate
+from .data import SYMMETRIES, StepSample, collate
 from .losses import apply_pose, chamfer, match_components
 from .net import PoseNet
 
@@ -51,13 +51,13 @@ def step_records(R: torch.Tensor, t: torch.Tensor, batch: dict[str, Any]) -> lis
     cd_m = cd[idx, torch.arange(C)[None, :], perm]
     Rg_m = Rg[idx, perm]
     gd = rotation_error(R, Rg_m)
-    # the same error up to the PCA sign flips each cloud is symmetric under (rotations that give the same shape)
-    flips = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]], dtype=R.dtype)
-    gd_all = rotation_error(R[..., None, :, :], Rg_m[..., None, :, :] * flips[:, None, :])
+    # the same error up to the rotations each cloud is symmetric under (they give the same shape)
     sym = batch.get("sym")
     if sym is None:
-        sym = torch.zeros(B, C, 4, dtype=torch.bool)
+        sym = torch.zeros(B, C, 1, dtype=torch.bool)
         sym[..., 0] = True
+    S = torch.from_numpy(SYMMETRIES).to(R.dtype)[: sym.shape[-1]]
+    gd_all = rotation_error(R[..., None, :, :], Rg_m[..., None, :, :] @ S)
     gd_sym = gd_all.masked_fill(~sym, float("inf")).min(-1).values
     te = (t - tg[idx, perm]).double().norm(dim=-1)
     out = []

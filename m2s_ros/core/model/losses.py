@@ -1,7 +1,7 @@
 """Training losses of the pose network, minimised over permutations of equivalent components.
 
 Per component c with canonical cloud X_c, predicted pose (R, t) and target pose (R*, t*):
-- rotation: geodesic angle between R and R* (radians), R* up to the PCA sign flips the cloud is symmetric under;
+- rotation: geodesic angle between R and R* (radians), R* up to the rotations the cloud is symmetric under;
 - translation: ||t - t*||^2;
 - Chamfer: squared nearest-neighbour distances, mean over points, summed over both directions, between R X_c + t and
   R* X_c + t*;
@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
+
+from .data import SYMMETRIES
 
 _BIG = 1e9
 
@@ -57,26 +59,26 @@ def apply_pose(R: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tenso
     return X @ R.transpose(-1, -2) + t[..., None, :]
 
 
-_FLIPS = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+_SYMMETRIES = torch.from_numpy(SYMMETRIES)
 
 
-def flip_terms(R: torch.Tensor, t: torch.Tensor, Rg: torch.Tensor, tg: torch.Tensor, X: torch.Tensor,
+def symmetric_terms(R: torch.Tensor, t: torch.Tensor, Rg: torch.Tensor, tg: torch.Tensor, X: torch.Tensor,
                allowed: torch.Tensor | None, w: "LossWeights") -> tuple[torch.Tensor, torch.Tensor]:
-    """(rotation, point-MSE) terms (...) against the best allowed symmetry flip of the target.
+    """(rotation, point-MSE) terms (...) against the best allowed symmetric variant of the target.
 
-    R, Rg (..., 3, 3); t, tg (..., 3); X (..., N, 3); allowed (..., 4) bool (flip 0, the identity, always allowed)
-    or None for no symmetry. A flip F = diag(+-1, +-1, +-1) of the PCA frame that maps the cloud onto itself gives
-    the same placed shape, so the target pose is only defined up to it: the terms take the best one (chosen
-    without gradient, as the permutation is).
+    R, Rg (..., 3, 3); t, tg (..., 3); X (..., N, 3); allowed (..., K) bool over `data.SYMMETRIES` (0, the
+    identity, always allowed) or None for no symmetry. A rotation S of the canonical frame that maps the cloud onto
+    itself gives the same placed shape, so the target is only defined up to it (Rg S): the terms take the best
+    allowed one (chosen without gradient, as the permutation is).
     """
     if allowed is None or not bool(allowed[..., 1:].any()):
         return geodesic(R, Rg), (apply_pose(R, t, X) - apply_pose(Rg, tg, X)).pow(2).sum(-1).mean(-1)
-    F = _FLIPS.to(Rg.dtype).to(Rg.device)                      # (4, 3): column signs
-    Rf = Rg[..., None, :, :] * F[:, None, :]                     # (..., 4, 3, 3) = Rg @ diag(f)
-    rot = geodesic(R[..., None, :, :], Rf)                       # (..., 4)
+    S = _SYMMETRIES.to(Rg.dtype).to(Rg.device)[: allowed.shape[-1]]  # (K, 3, 3)
+    Rf = Rg[..., None, :, :] @ S                                 # (..., K, 3, 3) = Rg S_k
+    rot = geodesic(R[..., None, :, :], Rf)                       # (..., K)
     P = apply_pose(R, t, X)[..., None, :, :]                     # (..., 1, N, 3)
-    G = apply_pose(Rf, tg[..., None, :], X[..., None, :, :])     # (..., 4, N, 3)
-    mse = (P - G).pow(2).sum(-1).mean(-1)                        # (..., 4)
+    G = apply_pose(Rf, tg[..., None, :], X[..., None, :, :])     # (..., K, N, 3)
+    mse = (P - G).pow(2).sum(-1).mean(-1)                        # (..., K)
     with torch.no_grad():
         cost = (w.rot * rot + w.point_mse * mse).masked_fill(~allowed, float("inf"))
         k = cost.argmin(-1, keepdim=True)
@@ -117,7 +119,7 @@ def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.T
     """Total loss (scalar), its terms (floats, unweighted, mean over valid components) and the assignment (B, C).
 
     pred: {"R": (B,C,3,3), "t": (B,C,3)}; T_gt (B,C,4,4) targets T_cam_canon; points (B,C,N,3) canonical clouds;
-    sym (B,C,4) bool: the PCA sign flips under which each cloud is symmetric (`data.symmetry_flips`), or None.
+    sym (B,C,K) bool: which of `data.SYMMETRIES` map each cloud onto itself (`data.cloud_symmetries`), or None.
     """
     w = weights or LossWeights()
     mask = mask.bool()
@@ -135,12 +137,12 @@ def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.T
                 # cost of every (prediction i, target j) pair that may be swapped, with all per-component terms
                 b, i, j = pairs.unbind(1)
                 Gij = apply_pose(Rg[b, j], tg[b, j], points[b, i])
-                rot_p, mse_p = flip_terms(R[b, i], t[b, i], Rg[b, j], tg[b, j], points[b, i],
+                rot_p, mse_p = symmetric_terms(R[b, i], t[b, i], Rg[b, j], tg[b, j], points[b, i],
                                           None if sym is None else sym[b, i], w)
                 cost_pairs = (w.rot * rot_p + w.trans * (t[b, i] - tg[b, j]).pow(2).sum(-1)
                               + w.chamfer * chamfer(P[b, i, :k], Gij[:, :k]) + w.point_mse * mse_p)
                 G = apply_pose(Rg, tg, points)
-                rot_d, mse_d = flip_terms(R, t, Rg, tg, points, sym, w)
+                rot_d, mse_d = symmetric_terms(R, t, Rg, tg, points, sym, w)
                 diag = (w.rot * rot_d + w.trans * (t - tg).pow(2).sum(-1)
                         + w.chamfer * chamfer(P[:, :, :k], G[:, :, :k]) + w.point_mse * mse_d)
                 cost = torch.full((B, C, C), _BIG, dtype=P.dtype, device=P.device)
@@ -155,7 +157,7 @@ def pose_loss(pred: dict[str, torch.Tensor], T_gt: torch.Tensor, points: torch.T
 
     m = mask.to(P.dtype)
     n = m.sum().clamp(min=1.0)
-    rot_c, mse_c = flip_terms(R, t, Rg_m, tg_m, points, sym, w)
+    rot_c, mse_c = symmetric_terms(R, t, Rg_m, tg_m, points, sym, w)
     l_rot = (rot_c * m).sum() / n
     l_trans = ((t - tg_m).pow(2).sum(-1) * m).sum() / n
     l_cd = (chamfer(P[:, :, :k], G[:, :, :k]) * m).sum() / n
