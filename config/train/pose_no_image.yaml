@@ -23,10 +23,10 @@ loss: {rot: 1.0, trans: 1.0, chamfer: 1.0, point_mse: 20.0, equiv: 0.1, chamfer_
 train:
   batch_size: 20              # whole divisions: 4 x 5 views of the same clouds (group_views)
   group_views: true
-  lr: 1.0e-3
+  lr: 3.0e-4                   # measured best of 1e-3 / 3e-4 on a 200-step fit (ours and mean_max alike)
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 30          # minutes of training steps on one core; the cosine follows this clock
+  time_budget_min: 25          # minutes of training steps on one core; the cosine follows this clock
   max_steps: null
   grad_clip: 1.0
   log_every: 20
