@@ -50,6 +50,10 @@ def test_pose_eval_json_keyed_by_method_then_family(tiny_data, tmp_path, capsys)
     assert list(res) == ["ours", "ours@1min"] and res["ours"] == res["ours@1min"]
     with pytest.raises(SystemExit):
         main(["--data", str(tiny_data), "--checkpoint", f"ours@1min={tmp_path / 'missing.pt'}"])
+    # the picture of the model at work
+    sheet = tmp_path / "sheet.png"
+    assert main(["--data", str(tiny_data), "--checkpoint", str(a), "--pictures", str(sheet)]) == 0
+    assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and sheet.stat().st_size > 5000
 
 
 def test_pose_bench_json(tmp_path, capsys):

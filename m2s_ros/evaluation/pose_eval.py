@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-samples", type=int, default=None, help="evaluate only the first N samples")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on 2 shared cores)")
+    ap.add_argument("--pictures", default=None, metavar="PNG",
+                    help="also draw test steps with target (green) and predicted (red) points of ours (or the first)")
     ap.add_argument("--meta", action="store_true", help="add training time etc. under '_meta' in the JSON")
     ap.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     args = ap.parse_args(argv)
@@ -128,6 +130,12 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("the shipped model %s is absent", DEFAULT_CHECKPOINT)
     results, meta = evaluate_checkpoints(checkpoints, args.data, args.split, args.max_samples, args.batch_size,
                                          progress=not args.json)
+    if args.pictures:
+        from m2s_ros.evaluation.pose_pictures import save_prediction_sheet
+
+        method = "ours" if "ours" in checkpoints else next(iter(checkpoints))
+        model, _ = load_model(checkpoints[method])
+        print(f"pictures of {method}: {save_prediction_sheet(model, args.data, args.pictures, split=args.split)}")
     print(f"pose metrics on {args.data} ({args.split}); PA threshold CD < 0.01 m^2")
     print(format_table(results, meta))
     if args.json:
