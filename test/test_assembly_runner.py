@@ -212,10 +212,18 @@ def test_identical_parts_take_the_slot_on_their_own_side(tmp_path):
         summary = r.run()
         cell.place = original
         assert summary["steps_done"] == 1, summary
-        # same item: the two slots are filled; each leg travelled to the slot on its own side
-        slots = sorted(np.round([meshes[1].centroid[:2], meshes[2].centroid[:2]], 3).tolist())
-        assert sorted(np.round([placed["p1"][:2], placed["p2"][:2]], 3).tolist()) == slots, pose_source
-        assert placed["p1"][0] < 0 < placed["p2"][0], pose_source
+        # same item: two distinct seat corners are filled (ground truth may take a symmetric variant of the square
+        # seat, which turns the slots about its centre); each leg travelled to the slot on its own side
+        got = np.round([placed["p1"][:2], placed["p2"][:2]], 3)
+        assert np.allclose(np.abs(got), 0.15, atol=2e-3) and not np.allclose(got[0], got[1]), pose_source
+        here = np.array([transform_points(world[f"p{k}"], meshes[k].centroid[None])[0][:2] for k in (1, 2)])
+        travel = np.linalg.norm(here - got, axis=1).sum()
+        swapped = np.linalg.norm(here - got[::-1], axis=1).sum()
+        assert travel <= swapped + 1e-9, pose_source
+        if pose_source == "model":
+            slots = sorted(np.round([meshes[1].centroid[:2], meshes[2].centroid[:2]], 3).tolist())
+            assert sorted(got.tolist()) == slots
+            assert placed["p1"][0] < 0 < placed["p2"][0]
         cell.world = world
 
 
