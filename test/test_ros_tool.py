@@ -34,7 +34,13 @@ def test_topic_service_node_lists(sim):
     assert "/camera/color/image_raw [sensor_msgs/msg/Image]" in topics.stdout
     services = _m2s("service", "list")
     assert "/sim/spawn" in services.stdout and "/cell_sim/health" in services.stdout
-    assert "/cell_sim" in _m2s("node", "list").stdout
+    # discovery is asynchronous: a fresh process may list nodes before cell_sim's announcement reaches it
+    nodes = ""
+    for _ in range(3):
+        nodes = _m2s("node", "list").stdout
+        if "/cell_sim" in nodes:
+            break
+    assert "/cell_sim" in nodes
 
 
 def test_echo_once_pretty_prints_json_payloads(sim):
