@@ -209,9 +209,12 @@ def _cmd_service_call(t: _Tool, a: argparse.Namespace) -> int:
 def _cmd_node_list(t: _Tool, a: argparse.Namespace) -> int:
     t.discover()
     me = t.node.get_name()
-    for name, ns in sorted(t.node.get_node_names_and_namespaces()):
-        if name != me and not name.startswith("m2s_cli_"):
-            print(f"{ns.rstrip('/')}/{name}")
+    names = {f"{ns.rstrip('/')}/{name}" for name, ns in t.node.get_node_names_and_namespaces()
+             if name != me and not name.startswith("m2s_cli_")}
+    # every node of the cell answers /<node>/health; its service can be discovered before its node entry is
+    names |= {srv[: -len("/health")] for srv, _ in t.node.get_service_names_and_types() if srv.endswith("/health")}
+    for n in sorted(names):
+        print(n)
     return 0
 
 
