@@ -28,19 +28,24 @@ def sim(tmp_path_factory):
         yield c
 
 
-def test_topic_service_node_lists(sim):
-    topics = _m2s("topic", "list", "-t")
-    assert topics.returncode == 0
-    assert "/camera/color/image_raw [sensor_msgs/msg/Image]" in topics.stdout
-    services = _m2s("service", "list")
-    assert "/sim/spawn" in services.stdout and "/cell_sim/health" in services.stdout
-    # discovery is asynchronous: a fresh process may list nodes before cell_sim's announcement reaches it
-    nodes = ""
-    for _ in range(3):
-        nodes = _m2s("node", "list").stdout
-        if "/cell_sim" in nodes:
+def _listing(*args: str, expect: str, tries: int = 3) -> str:
+    """The CLI's listing, asked again while `expect` is missing: discovery in a fresh process is asynchronous."""
+    out = ""
+    for _ in range(tries):
+        r = _m2s(*args)
+        assert r.returncode == 0, r.stderr
+        out = r.stdout
+        if expect in out:
             break
-    assert "/cell_sim" in nodes
+    return out
+
+
+def test_topic_service_node_lists(sim):
+    assert "/camera/color/image_raw [sensor_msgs/msg/Image]" in _listing("topic", "list", "-t",
+                                                                          expect="/camera/color/image_raw")
+    services = _listing("service", "list", expect="/cell_sim/health")
+    assert "/sim/spawn" in services and "/cell_sim/health" in services
+    assert "/cell_sim" in _listing("node", "list", expect="/cell_sim")
 
 
 def test_echo_once_pretty_prints_json_payloads(sim):
