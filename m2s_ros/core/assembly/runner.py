@@ -206,7 +206,7 @@ class AssemblyRunner:
             except ValueError as e:
                 raise StepFailure("estimate_invalid", str(e)) from e
             targets[base.id] = poses[base.id]
-            targets, _ = self.assign_identical(comps, base, targets, poses)
+            targets = self.assign_identical(comps, base, targets, poses)
             lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
             if lowest > best_depth + 1e-6:
                 best, best_depth = targets, lowest
@@ -233,22 +233,21 @@ class AssemblyRunner:
                 assembled = np.concatenate([transform_points(T_item, self._points(q)) for q in base.parts])
                 fit = float(np.mean(tree.query(assembled)[0]))
                 targets = {c.id: T_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
-                targets, _ = self.assign_identical(comps, base, targets, poses)
                 lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
                 # fits the real base first, then above the table. (Preferring the least travel among equally
                 # fitting variants was tried: its targets made the arms fail in execution in the e2e test.)
                 key = (fit > tol, -min(lowest, 0.0), fit)
                 if best_key is None or key < best_key:
                     best, best_key = targets, key
+        best = self.assign_identical(comps, base, best, poses)
         best[base.id] = poses[base.id]
         return best
 
     def assign_identical(self, comps: list[Body], base: Body, targets: dict[str, np.ndarray],
-                         poses: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
+                         poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Identical movers may trade targets (the result is the same item): each class is assigned by the
         Hungarian method on the horizontal travel from where each part lies to each slot, so a part takes the free
-        slot on its own side of the table rather than one only the far arm could reach. Returns the targets and
-        the total travel of all movers (m)."""
+        slot on its own side of the table rather than one only the far arm could reach."""
         from scipy.optimize import linear_sum_assignment
 
         out = dict(targets)
@@ -266,10 +265,7 @@ class AssemblyRunner:
                 i, j = ids[r], ids[c]
                 # part i in part j's slot: map i's shape onto j's through their shared canonical frame
                 out[i] = targets[j] @ self._canonical(parts[j]) @ invert(self._canonical(parts[i]))
-        travel = sum(float(np.linalg.norm(self._centre(movers[i].parts[0], poses[i])[:2]
-                                          - self._centre(movers[i].parts[0], out[i])[:2]))
-                     for i in movers if len(movers[i].parts) == 1)
-        return out, travel
+        return out
 
     def _centre(self, part: int, T_world_part: np.ndarray) -> np.ndarray:
         return transform_points(T_world_part, self.meshes[part].centroid[None])[0]
