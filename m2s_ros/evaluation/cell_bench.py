@@ -19,26 +19,23 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def _timed_calls(node: Any, srv_type: Any, name: str, make_request, n: int, timeout: float = 5.0) -> np.ndarray:
+def _timed_calls(cell: Any, srv_type: Any, name: str, make_request, n: int, timeout: float = 5.0) -> np.ndarray:
     """Round-trip times (s) of n calls through one persistent client (no per-call discovery)."""
-    client = node.create_client(srv_type, name)
-    try:
-        if not client.wait_for_service(timeout_sec=10.0):
-            raise RuntimeError(f"service {name} not available")
-        out = []
-        for i in range(n + 5):
-            done = threading.Event()
-            t0 = time.perf_counter()
-            fut = client.call_async(make_request())
-            fut.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout):
-                raise RuntimeError(f"{name} did not answer within {timeout} s")
-            dt = time.perf_counter() - t0
-            if i >= 5:  # warm-up calls are not counted
-                out.append(dt)
-        return np.array(out)
-    finally:
-        node.destroy_client(client)
+    client = cell.service_client(srv_type, name)
+    if not client.wait_for_service(timeout_sec=10.0):
+        raise RuntimeError(f"service {name} not available")
+    out = []
+    for i in range(n + 5):
+        done = threading.Event()
+        t0 = time.perf_counter()
+        fut = client.call_async(make_request())
+        fut.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout):
+            raise RuntimeError(f"{name} did not answer within {timeout} s")
+        dt = time.perf_counter() - t0
+        if i >= 5:  # warm-up calls are not counted
+            out.append(dt)
+    return np.array(out)
 
 
 def _smooth(names: list[str], q0: np.ndarray, q1: np.ndarray, T: float) -> dict[str, Any]:
@@ -79,8 +76,8 @@ def run_bench(calls: int = 200, moves: int = 4, domain_id: int = 57) -> dict[str
             r.load_namespace = dumps({})
             return r
 
-        rt_json = _timed_calls(cell.node, JSON_SRV, "/sim/status", json_req, calls)
-        rt_trig = _timed_calls(cell.node, Trigger, "/cell_sim/health", Trigger.Request, calls)
+        rt_json = _timed_calls(cell, JSON_SRV, "/sim/status", json_req, calls)
+        rt_trig = _timed_calls(cell, Trigger, "/cell_sim/health", Trigger.Request, calls)
         res["json_rt_ms"] = {"median": 1e3 * float(np.median(rt_json)), "p95": 1e3 * float(np.percentile(rt_json, 95))}
         res["trigger_rt_ms"] = {"median": 1e3 * float(np.median(rt_trig)),
                                 "p95": 1e3 * float(np.percentile(rt_trig, 95))}

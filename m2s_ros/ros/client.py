@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import importlib
 import json
+import sys
 import threading
+import time
 from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
+from rclpy.wait_for_message import wait_for_message as rclpy_wait_for_message
 from std_srvs.srv import SetBool, Trigger
 
 from m2s_ros.ros.framework import JSON_SRV, QOS_DEFAULT, JsonServiceError, call_blocking, dumps
@@ -28,7 +31,12 @@ def import_type(type_name: str) -> Any:
 
 
 class RosClient:
-    """Calls services and reads topics in `domain_id` from a private context; close() when done."""
+    """Calls services and reads topics in `domain_id` from a private context; close() when done.
+
+    rclpy's executor is not safe against entities destroyed from another thread while it waits (ros2/rclpy#1206,
+    #1284); once that ended the spin thread and left every later call of a test module unanswered. So service
+    clients are created once and kept, and wait_for_message subscribes on a second node that no executor spins.
+    """
 
     def __init__(self, domain_id: int | None = None, name: str = "m2s_client"):
         self.context = Context()
@@ -36,21 +44,36 @@ class RosClient:
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
+        self._lock = threading.Lock()
+        self._clients: dict[tuple[Any, str], Any] = {}
+        self._reader = rclpy.create_node(f"{name}_reader", context=self.context)
+        self._reader_lock = threading.Lock()
+        self._closing = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # noqa: BLE001 - shutdown races end the spin thread quietly
-            pass
+        # spin_once in a loop, not spin(): one failed wake-up must not end the thread that delivers every answer
+        while not self._closing.is_set() and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.1)
+            except ExternalShutdownException:
+                return
+            except Exception as e:  # noqa: BLE001 - log and keep spinning; at close, shutdown races end the loop
+                if self._closing.is_set() or not self.context.ok():
+                    return
+                print(f"m2s RosClient: executor error ignored: {type(e).__name__}: {e}", file=sys.stderr)
+
+    def service_client(self, srv_type: Any, service: str) -> Any:
+        """One kept client per (type, service), shared by every call."""
+        with self._lock:
+            client = self._clients.get((srv_type, service))
+            if client is None:
+                client = self._clients[(srv_type, service)] = self.node.create_client(srv_type, service)
+            return client
 
     def _call(self, srv_type: Any, service: str, request: Any, timeout: float) -> Any:
-        client = self.node.create_client(srv_type, service)
-        try:
-            return call_blocking(client, service, request, timeout, wait_s=10.0)
-        finally:
-            self.node.destroy_client(client)
+        return call_blocking(self.service_client(srv_type, service), service, request, timeout, wait_s=10.0)
 
     def call_json_raw(self, service: str, text: str, timeout: float = 10.0) -> dict[str, Any]:
         """Send raw text (for malformed-input tests); returns the parsed reply, ok or not."""
@@ -78,31 +101,27 @@ class RosClient:
         return bool(res.success), str(res.message)
 
     def wait_for_message(self, topic: str, msg_type: Any, timeout: float = 10.0, qos: QoSProfile | None = None) -> Any:
-        """First message on `topic` within `timeout` s, or None."""
-        got: list[Any] = []
-        done = threading.Event()
-
-        def cb(msg: Any) -> None:
-            if not got:
-                got.append(msg)
-                done.set()
-
-        sub = self.node.create_subscription(msg_type, topic, cb, qos or QOS_DEFAULT)
-        try:
-            done.wait(timeout)
-        finally:
-            self.node.destroy_subscription(sub)
-        return got[0] if got else None
+        """First message on `topic` within `timeout` s, or None (a latched topic's last message counts)."""
+        deadline = time.monotonic() + timeout
+        with self._reader_lock:
+            while (left := deadline - time.monotonic()) > 0:
+                ok, msg = rclpy_wait_for_message(msg_type, self._reader, topic, qos_profile=qos or QOS_DEFAULT,
+                                                 time_to_wait=left)
+                if ok:
+                    return msg
+        return None
 
     def publisher(self, topic: str, msg_type: Any, qos: QoSProfile | None = None) -> Any:
         return self.node.create_publisher(msg_type, topic, qos or QOS_DEFAULT)
 
     def close(self) -> None:
+        self._closing.set()
         try:
             self.executor.shutdown(timeout_sec=1.0)
         except Exception:  # noqa: BLE001
             pass
         self.node.destroy_node()
+        self._reader.destroy_node()
         if self.context.ok():
             rclpy.shutdown(context=self.context)
         self._thread.join(timeout=2.0)
