@@ -96,6 +96,7 @@ motion_planner:
       speed_scale: 1.0                    # fraction of the velocity limits (accelerations scale with its square)
       cartesian_step: 0.005               # m between IK points on straight tool motions
       max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
+      free_padding: 0.02                  # m kept from parts and the other arm on free motions (else planned without)
       preplace_distance: 0.08             # m before the target, against the insertion direction
       max_grasp_candidates: 4            # feasible grasps ranked (IK + collision-free at grasp and pre-grasp)
       max_grasp_attempts: 24             # candidates tried at most (bounds the time to say no_grasp)

@@ -233,13 +233,17 @@ class AssemblyRunner:
                 assembled = np.concatenate([transform_points(T_item, self._points(q)) for q in base.parts])
                 fit = float(np.mean(tree.query(assembled)[0]))
                 targets = {c.id: T_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
+                targets = self.assign_identical(comps, base, targets, poses)
                 lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
-                # fits the real base first, then above the table. (Preferring the least travel among equally
-                # fitting variants was tried: its targets made the arms fail in execution in the e2e test.)
-                key = (fit > tol, -min(lowest, 0.0), fit)
+                travel = sum(float(np.linalg.norm((self._centre(c.parts[0], targets[c.id])
+                                                   - self._centre(c.parts[0], poses[c.id]))[:2]))
+                             for c in comps if c.id != base.id)
+                # fits the real base first, then above the table, then the least travel: symmetric variants of
+                # the base fit equally well, and the one that brings each slot to the side its part lies on leaves
+                # each arm the slots it can reach
+                key = (fit > tol, round(-min(lowest, 0.0), 3), round(travel, 3), fit)
                 if best_key is None or key < best_key:
                     best, best_key = targets, key
-        best = self.assign_identical(comps, base, best, poses)
         best[base.id] = poses[base.id]
         return best
 

@@ -324,9 +324,19 @@ class CoalChecker:
         self.gmodel = gm
         self.gdata = gm.createData()
         if padding > 0:
-            for req in self.gdata.collisionRequests:
-                req.security_margin = padding
+            # clearance from parts and the other arm only: links of one arm, and the lower links and the table,
+            # are close by design
+            for k, cp in enumerate(gm.collisionPairs):
+                if self._padded(self.owner[cp.first], self.owner[cp.second]):
+                    self.gdata.collisionRequests[k].security_margin = padding
         self.manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.model, self.gmodel, self.gdata)
+
+    @staticmethod
+    def _padded(a: str, b: str) -> bool:
+        kinds = {a.split(":", 1)[0], b.split(":", 1)[0]}
+        if not kinds & {"arm", "held"}:
+            return False
+        return "other" in kinds or ("body" in kinds and f"body:{TABLE_ID}" not in (a, b))
 
     def _pair_active(self, a: str, b: str, excl: frozenset[frozenset[str]], held_id: str | None) -> bool:
         ka, na = a.split(":", 1)

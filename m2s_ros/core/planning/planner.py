@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -161,6 +161,9 @@ class MotionPlanner:
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
         self.ik_seeds = int(params.get("ik_seeds", 8))
         self.max_grasp_attempts = int(params.get("max_grasp_attempts", 24))
+        # clearance kept from parts and the other arm on free motions (the arm lags its trajectory under load);
+        # a free motion that cannot keep it is planned again without
+        self.free_padding = float(params.get("free_padding", 0.02))
         self.table = table_body(cell.table_size)
         self.stats = {"checks": 0, "check_s": 0.0}
 
@@ -193,7 +196,7 @@ class MotionPlanner:
         return Body(part_id, base.T_world_mesh, meshes=meshes)
 
     def _checker(self, arm: str, scene: PlanningScene, *, exclude: Sequence[str] = (), held: Holding | None = None,
-                 gripper: float | None = None, allowed: set | None = None):
+                 gripper: float | None = None, allowed: set | None = None, padding: float = 0.0):
         carried = set(scene.group(held.part)) if held else set()
         bodies = [self.table] + [sp.body() for pid, sp in scene.parts.items()
                                  if pid not in exclude and pid not in carried and not self._held_by_other(arm, scene, pid)]
@@ -204,7 +207,8 @@ class MotionPlanner:
             other_arms=self._other_arms(arm, scene),
             allowed=allowed or set(),
         )
-        return make_checker(self.checker_kind, self.kin[arm], cs)
+        kw = {"padding": padding} if padding > 0 and self.checker_kind == "coal" else {}  # pybullet: comparison only
+        return make_checker(self.checker_kind, self.kin[arm], cs, **kw)
 
     def _touching(self, scene: PlanningScene, part_id: str, margin: float = 0.005) -> list[str]:
         """Parts whose bounding boxes come within `margin` of the part's (candidates for resting contact)."""
@@ -297,6 +301,23 @@ class MotionPlanner:
                           "rrt_cpu_ms": 1e3 * res.stats.get("rrt_cpu_s", res.plan_time), "plan_ms": 1e3 * res.plan_time,
                           "path_length": path_length(res.path), "checks": res.n_checks}
 
+    def _free_motion(self, arm: str, q0: np.ndarray, q1: np.ndarray,
+                     checker_for: Callable[[float], Any]) -> tuple[np.ndarray, dict, Trajectory, Any]:
+        """A free path and its trajectory, keeping `free_padding` from parts and the other arm where it can."""
+        last: _Fail | None = None
+        for pad in ([self.free_padding, 0.0] if self.free_padding > 0 else [0.0]):
+            checker = checker_for(pad)
+            try:
+                path, st = self._free_path(arm, q0, q1, checker)
+                traj = self._trajectory(path, checker)
+                self._count(checker)
+                st["padding"] = pad
+                return path, st, traj, checker
+            except _Fail as f:
+                self._count(checker)
+                last = f
+        raise last
+
     # -- public API ------------------------------------------------------------------------------------------------
     def plan_move(self, arm: str, scene: PlanningScene, q_start: Sequence[float], *, goal_joints: Sequence[float] | None = None,
                   goal_pose: np.ndarray | None = None) -> MotionResult:
@@ -314,8 +335,9 @@ class MotionPlanner:
                 q1 = self._ik(arm, goal_pose, q0, checker)
             else:
                 raise _Fail("invalid_request", "give goal_joints or goal_pose")
-            path, st = self._free_path(arm, q0, q1, checker)
-            traj = self._trajectory(path, checker)
+            grip = gripper_drive_for_width(held.width, self.limits) if held else None
+            path, st, traj, _ = self._free_motion(
+                arm, q0, q1, lambda pad: self._checker(arm, scene, held=held, gripper=grip, padding=pad))
             self._count(checker)
             st.update(total_ms=1e3 * (time.perf_counter() - t0), duration=traj.duration, bound=traj.bound)
             return MotionResult(True, trajectory=traj, path=path, stats=st)
@@ -366,8 +388,8 @@ class MotionPlanner:
             for _, g, q_pre in ranked:
                 try:
                     free = self._checker(arm, scene)
-                    path, st = self._free_path(arm, q0, q_pre, free)
-                    approach = self._trajectory(path, free)
+                    path, st, approach, _ = self._free_motion(
+                        arm, q0, q_pre, lambda pad: self._checker(arm, scene, padding=pad))
                     # Descent: the open fingers straddle the part; nothing may touch.
                     down = self._straight(arm, q_pre, g.pre_grasp(gs.approach_distance), g.T_world_tool, free)
                     grasp = self._trajectory(down, free, straight=True)
@@ -410,8 +432,8 @@ class MotionPlanner:
             scene_c = PlanningScene(scene.parts, scene.arm_states, scene.arm_motions, {**scene.holding, arm: held})
             carry_checker = self._checker(arm, scene_c, held=held, gripper=closed)
             q_pre = self._ik(arm, T_pre, q0, carry_checker)
-            path, st = self._free_path(arm, q0, q_pre, carry_checker)
-            carry = self._trajectory(path, carry_checker)
+            path, st, carry, _ = self._free_motion(
+                arm, q0, q_pre, lambda pad: self._checker(arm, scene_c, held=held, gripper=closed, padding=pad))
             # Insertion: the held part may touch its mating parts, and the table when it comes to rest on it.
             allowed = {frozenset((held.part, m)) for m in mating}
             body = self._group_body(scene_c, held.part)
