@@ -91,3 +91,21 @@ def test_other_arm_is_an_obstacle(setup):
     # a planned motion: any of its configurations blocks
     motion = [cell.arms["right_arm"].home, qr]
     assert CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, motion)])).in_collision(ql)
+
+
+def test_padding_keeps_clearance_from_parts_not_from_the_table_or_itself(setup):
+    cell, kl, kr = setup
+    q = np.asarray(cell.arms["left_arm"].home)
+    free = CollisionScene(bodies=[table_body(cell.table_size)], other_arms=[OtherArm(kr, [cell.arms["right_arm"].home])])
+    assert not CoalChecker(kl, free, padding=0.05).in_collision(q)  # the links and the table are close by design
+    tool = kl.fk(q)[:3, 3]
+    for dy in np.linspace(0.2, 0.0, 81):  # a small block beside the gripper, moved in until ~1 cm away
+        block = Body("block", make_pose(tool + [0.0, dy, 0.08]), meshes=[box([0.02, 0.02, 0.02])])
+        sc = CollisionScene(bodies=[block])
+        d = CoalChecker(kl, sc).min_distance(q)
+        if 0.005 < d < 0.015:
+            break
+    else:
+        pytest.fail("no block position 5-15 mm from the gripper")
+    assert not CoalChecker(kl, sc).in_collision(q)
+    assert CoalChecker(kl, sc, padding=0.02).in_collision(q)

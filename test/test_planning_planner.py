@@ -138,3 +138,25 @@ def test_insertion_contact_only_with_mating_parts(planner):
     assert not blocked.ok and blocked.reason in ("goal_in_collision", "straight_path_in_collision")
     ok = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
     assert ok.ok, (ok.reason, ok.message)
+
+
+def test_free_motions_keep_their_padding_where_they_can(planner):
+    cell, mp = planner
+    post = ScenePart("post", make_pose([0.0, 0.0, 0.0]), [box([0.04, 0.04, 0.4], np.array([-0.25, 0.15, 0.2]))])
+    sc = PlanningScene({"post": post}, arm_states={a: c.home for a, c in cell.arms.items()})
+    down = np.diag([1.0, -1.0, -1.0, 1.0])
+    T = down.copy()
+    T[:3, 3] = [-0.25, 0.3, 0.2]  # behind the post, seen from home
+    res = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T)
+    assert res.ok, res.message
+    assert res.stats["padding"] == pytest.approx(mp.free_padding) and mp.free_padding >= 0.01
+    checker = mp._checker("left_arm", sc)
+    clearance = min(checker.min_distance(q) for q in densify(res.trajectory.q, 0.01))
+    assert clearance >= mp.free_padding - 2e-3
+    # a goal closer to a part than the padding is still reached, planned without it
+    pedestal = ScenePart("pedestal", make_pose([0.0, 0.0, 0.0]), [box([0.15, 0.15, 0.1], np.array([-0.25, 0.15, 0.05]))])
+    sc = PlanningScene({"pedestal": pedestal}, arm_states={a: c.home for a, c in cell.arms.items()})
+    T[:3, 3] = [-0.25, 0.15, 0.1 + 0.01]  # tool point (the finger tips) 1 cm above the pedestal, pointing down
+    res = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T)
+    assert res.ok, res.message
+    assert res.stats["padding"] == 0.0
