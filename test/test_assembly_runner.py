@@ -1,6 +1,7 @@
 """The assembly runner on an in-process fake cell: alignment math, failures with reasons, resume without redoing."""
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 
@@ -262,3 +263,60 @@ def test_crash_inside_a_step_resumes_with_the_parts_already_fastened(tmp_path):
     assert summary["steps_done"] == 2 and summary["failed"] is None
     assert first not in {c.split()[-1] for c in cell.calls if c.startswith("pick")}
     assert RunRecord(tmp_path / "run").load_state()["ended"]
+
+
+class ReachCell(FakeCell):
+    """Plans like the cell's port: the left arm reaches x < 0.1 m, the right arm x > -0.1 m (part centroids)."""
+
+    REACH = {"left_arm": lambda x: x < 0.1, "right_arm": lambda x: x > -0.1}
+
+    def plan_transfer(self, arms, body, targets, mating=(), at=None):
+        part = int(body.id[1:])
+        here = transform_points(self.world[body.id] if at is None else at, self.meshes[part].centroid[None])[0]
+        for arm in arms:
+            for T in targets:
+                there = transform_points(T, self.meshes[part].centroid[None])[0]
+                if self.REACH[arm](here[0]) and self.REACH[arm](there[0]):
+                    self.calls.append(f"plan {arm} {body.id}" + (" what-if" if at is not None else ""))
+                    return arm, T
+        raise StepFailure("no_path", f"{body.id}: no arm reaches both where it lies and its target")
+
+    def go_home(self, arm):
+        self.calls.append(f"home {arm}")
+
+
+def test_a_part_one_arm_reaches_is_handed_to_the_arm_that_reaches_its_slot(tmp_path):
+    meshes = _stool()
+    graph = {"steps": [{"id": 0, "children": [[0], [1]]}], "equivalence": []}
+    images = {0: tmp_path / "m0.png"}
+    images[0].write_bytes(b"png")
+
+    def runner(cell, name, **kw):
+        return AssemblyRunner(port=cell, record=RunRecord(tmp_path / name), meshes=meshes, graph=graph,
+                              manual_images=images, arms=["left_arm", "right_arm"], points_per_component=512,
+                              pose_source="ground_truth", **kw)
+
+    def cell():
+        c = ReachCell(meshes)
+        c.world["p0"] = make_pose((0.3, 0.0, 0.0))  # every corner of the seat at x > 0.1: the right arm's only
+        c.world["p1"] = make_pose((-0.6 - 0.15, 0.0, 0.0))  # the leg stands at x = -0.6: the left arm's only
+        del c.world["p2"], c.world["p3"]  # not in this job
+        return c
+
+    without = runner(cell(), "no_table").run()  # nowhere to set it down: the step fails with the reason
+    assert without["steps_done"] == 0 and without["failed"]["reason"].startswith("no_path")
+
+    c = cell()
+    r = runner(c, "table", table_size=(1.2, 0.8, 0.05))
+    summary = r.run()
+    assert summary["steps_done"] == 1, (summary["failed"]["reason"], c.calls)
+    assert c.calls[c.calls.index("pick left_arm p1"):] == [
+        "pick left_arm p1", "place left_arm p1", "release left_arm", "home left_arm",
+        "plan right_arm p1", "pick right_arm p1", "place right_arm p1", "fasten p1 p0", "release right_arm"]
+    events = [json.loads(line) for line in (tmp_path / "table" / "events.jsonl").read_text().splitlines()]
+    hand = [e for e in events if e["event"] == "hand_over"]
+    assert len(hand) == 1 and hand[0]["by"] == "left_arm" and hand[0]["to"] == "right_arm"
+    spot = np.asarray(hand[0]["spot"]["position"])
+    set_down = transform_points(make_pose(spot, hand[0]["spot"]["orientation"]), meshes[1].centroid[None])[0]
+    assert -0.1 < set_down[0] < 0.1 and abs(set_down[1]) <= 0.4  # where both reach, on the table
+    assert set_down[0] < 0.1 - 0.02  # clear of the seat (x from 0.1)

@@ -65,6 +65,9 @@ class RosCellPort:
         except JsonServiceError as e:
             if self.node.cancel_requested():
                 raise Cancelled() from e
+            # kept for diagnosis: what the arm was asked to follow, and the scene it was planned in
+            self.record.path(f"failed_trajectory_{arm}.json").write_text(json.dumps(
+                {"arm": arm, "error": {"code": e.code, "message": e.message}, "trajectory": trajectory}))
             raise StepFailure("execution_failed", f"{arm}: {e.code}: {e.message}") from e
 
     def _gripper(self, arm: str, close: bool) -> None:
@@ -74,11 +77,13 @@ class RosCellPort:
         if not res.success:
             raise StepFailure("gripper_failed", f"{arm}: {res.message}")
 
-    def _set_scene(self, held: dict[str, str] | None = None) -> None:
+    def _set_scene(self, held: dict[str, str] | None = None, at: dict[str, np.ndarray] | None = None) -> None:
+        """The planner's scene from the last known poses; `at` moves bodies for a what-if plan."""
         bodies = []
+        poses = {**self.poses, **(at or {})}
         for b in self.bodies.values():
-            if b.id in self.poses:
-                bodies.append({**self._body_json(b), "pose": pose_to_json(self.poses[b.id])})
+            if b.id in poses:
+                bodies.append({**self._body_json(b), "pose": pose_to_json(poses[b.id])})
         scene = {"bodies": bodies, "held": held or self.held}
         self.record.path("planning_scene.json").write_text(json.dumps(scene))  # the last scene, for debugging
         self._json("/motion_planner/set_scene", scene, timeout=20.0)
@@ -139,10 +144,12 @@ class RosCellPort:
                 for c in rep["components"]}
 
     def plan_transfer(self, arms: list[str], body: Body, targets: list[np.ndarray],
-                      mating: list[str] = ()) -> tuple[str, np.ndarray]:
-        """Plan pick then place (nothing moves) for each arm and each symmetric target; keep the first that works."""
-        self.mating[body.id] = list(mating)
-        self._set_scene()
+                      mating: list[str] = (), at: np.ndarray | None = None) -> tuple[str, np.ndarray]:
+        """Plan pick then place (nothing moves) for each arm and each symmetric target; keep the first that works.
+        With `at`, the part is imagined lying there: a feasibility check, nothing is kept."""
+        if at is None:
+            self.mating[body.id] = list(mating)
+        self._set_scene(at=None if at is None else {body.id: at})
         errors: list[tuple[str, str]] = []
         for arm in arms:
             try:
@@ -155,7 +162,7 @@ class RosCellPort:
             place_errors = []
             for k, target in enumerate(targets):
                 req = {"arm": arm, "part_id": body.id, "target_pose": pose_to_json(target), "q_start": q_lift,
-                       "register": False, "mating": self.mating.get(body.id, [])}
+                       "register": False, "mating": list(mating)}
                 if pick.get("object_in_tool"):
                     req["object_in_tool"] = pick["object_in_tool"]
                 try:
@@ -163,6 +170,8 @@ class RosCellPort:
                 except JsonServiceError as e:
                     place_errors.append((e.code, e.message))
                     continue
+                if at is not None:
+                    return arm, target
                 self._plans[body.id] = (arm, pick, place)
                 self.record.event("transfer_planned", body=body.id, arm=arm, symmetric_variant=k,
                                   tried=len(place_errors) + 1)
@@ -292,6 +301,17 @@ class RosCellPort:
         if retreat:
             self._execute(arm, retreat)
         self.clear_view([arm])
+
+    def go_home(self, arm: str) -> None:
+        """Out of the other arm's way (after setting a part down for it); with perception it is turned away
+        already, clear of the camera."""
+        if self.job.perception != "oracle":
+            return
+        plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(self.node.cell.arms[arm].home)},
+                          timeout=60.0)
+        traj = plan.get("trajectory")
+        if traj and len(traj["points"]) > 1:
+            self._execute(arm, traj)
 
     def recover_arms(self, arms: list[str]) -> None:
         """Start of a run (fresh or resumed after a crash): open the grippers and bring the arms home."""
@@ -483,7 +503,8 @@ class AssemblyExecutive(M2SNode):
             port=port, record=record, meshes=meshes, graph=graph, manual_images=images, arms=list(job.arms),
             pose_source=job.pose_source, position_tolerance=job.position_tolerance,
             angle_tolerance=job.angle_tolerance, seed=job.layout_seed,
-            progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel)
+            progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel,
+            table_size=self.cell.table_size)
         summary = runner.run()
         self._save_world(prepared, record)
         seconds = round(time.monotonic() - t0, 1)

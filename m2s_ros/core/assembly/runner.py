@@ -10,16 +10,18 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from m2s_ros.core.assembly.alignment import ComponentEstimate, choose_base, pose_error, world_targets
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.symmetry import mesh_symmetries
-from m2s_ros.core.geometry import invert, pca_canonical_frame, pose_from_json, pose_to_json, transform_points
+from m2s_ros.core.geometry import (invert, make_pose, pca_canonical_frame, pose_from_json, pose_to_json,
+                                   transform_points)
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +94,7 @@ class AssemblyRunner:
                  pose_source: str = "model", position_tolerance: float = 0.03, angle_tolerance: float = 0.25,
                  points_per_component: int = 1024, seed: int = 0,
                  progress: Callable[[int, int, str, str], None] | None = None,
-                 cancel: threading.Event | None = None):
+                 cancel: threading.Event | None = None, table_size: Sequence[float] | None = None):
         self.port, self.record, self.meshes, self.graph = port, record, meshes, graph
         self.manual_images, self.arms = manual_images, arms
         self.pose_source = pose_source
@@ -100,6 +102,9 @@ class AssemblyRunner:
         self.n_points, self.seed = points_per_component, seed
         self.progress = progress or (lambda *a: None)
         self.cancel = cancel or threading.Event()
+        # x, y extents of the table top (centred on the world origin, top at z = 0): where parts may be set down
+        # for the other arm; None: no hand-over
+        self.table_xy = None if table_size is None else np.asarray(table_size, float)[:2]
         self.steps = [StepSpec(i + 1, int(s["id"]), [sorted(int(p) for p in c) for c in s["children"]])
                       for i, s in enumerate(graph["steps"])]
         state = record.load_state()
@@ -305,6 +310,71 @@ class AssemblyRunner:
         if np.linalg.norm(target[:3, 3] - base_pose[:3, 3]) > 3.0:
             raise StepFailure("estimate_too_far", f"{body.id}'s target is {np.linalg.norm(target[:3, 3]):.2f} m away")
 
+    # -- hand-over through the table -------------------------------------------------------------------------------
+    def staging_spots(self, c: Body, T_now: np.ndarray, slot: np.ndarray, others: list[np.ndarray],
+                      clearance: float = 0.03, edge: float = 0.02, step: float = 0.05,
+                      max_spots: int = 8) -> list[np.ndarray]:
+        """Poses of `c` lying as it lies now, moved (and turned a quarter about z) to free places on the table,
+        those on the centre line between the arms and near its slot first. `others`: world vertices of everything
+        else there."""
+        verts = np.concatenate([transform_points(T_now @ c.offsets[p], self.meshes[p].vertices) for p in c.parts])
+        centre = verts.mean(0)
+        half = self.table_xy / 2 - edge
+        boxes = [(o[:, :2].min(0) - clearance, o[:, :2].max(0) + clearance) for o in others if len(o)]
+        scored = []
+        for yaw in (0.0, np.pi / 2):
+            R = make_pose(np.zeros(3), Rotation.from_euler("z", yaw).as_quat())
+            for x in np.arange(-half[0], half[0] + 1e-9, step):
+                for y in np.arange(-half[1], half[1] + 1e-9, step):
+                    M = make_pose([x, y, 0.0]) @ R @ make_pose([-centre[0], -centre[1], 0.0])
+                    xy = transform_points(M, verts)[:, :2]
+                    lo, hi = xy.min(0), xy.max(0)
+                    if np.any(lo < -half) or np.any(hi > half):
+                        continue
+                    if any(np.all(lo <= bh) and np.all(hi >= bl) for bl, bh in boxes):
+                        continue
+                    # the arms stand at the table's two short ends: both reach best along its centre line
+                    score = abs(x) + 0.25 * float(np.linalg.norm([x - slot[0], y - slot[1]]))
+                    scored.append((float(score), M @ T_now))
+        scored.sort(key=lambda d: d[0])
+        return [T for _, T in scored[:max_spots]]
+
+    def _hand_over(self, k: int, total: int, c: Body, arms: list[str], variants: list[np.ndarray], base: Body,
+                   targets: dict[str, np.ndarray], poses: dict[str, np.ndarray]) -> bool:
+        """Set `c` down on a free spot from which an arm can take it to its slot, with an arm that can reach it
+        now. True when done (the caller plans the transfer again); False when no spot works."""
+        if self.table_xy is None or len(arms) < 2:
+            return False
+        plan_transfer = self.port.plan_transfer
+        others = [np.concatenate([transform_points(poses[b.id] @ b.offsets[p], self.meshes[p].vertices)
+                                  for p in b.parts]) for b in self.bodies.values() if b.id != c.id and b.id in poses]
+        slot = self._centre(c.parts[0], variants[0] @ c.offsets[c.parts[0]])
+        for spot in self.staging_spots(c, poses[c.id], slot, others):
+            try:  # from the spot, can an arm take it to its slot? (planned with the part imagined there)
+                placer, _ = plan_transfer(arms, c, variants, mating=[base.id], at=spot)
+                # the other arm sets it down there, the placer holds still out of its way
+                setter, spot = plan_transfer([a for a in arms if a != placer] + [placer], c, [spot], mating=[])
+            except StepFailure:
+                continue
+            self.record.event("hand_over", body=c.id, by=setter, to=placer, spot=pose_to_json(spot))
+            self.progress(k - 1, total, "hand_over", f"step {k}: {setter} sets {c.id} down for {placer}")
+            self.port.pick(setter, c)
+            self._check_cancel()
+            self.port.place(setter, c, spot)
+            self.port.release(setter)
+            home = getattr(self.port, "go_home", None)
+            if home:
+                home(setter)
+            expect = getattr(self.port, "expect", None)
+            if expect:
+                expect(c.id, spot)
+            now = self.port.locate(list(self.bodies.values()))
+            if c.id not in now:
+                raise StepFailure("part_dropped", f"{c.id} was not seen after setting it down for {placer}")
+            poses.update(now)
+            return True
+        return False
+
     # -- the job --------------------------------------------------------------------------------------------------
     def _merge(self, c: Body, base: Body, T_base_c: np.ndarray) -> None:
         """`c` joins `base`: the new body keeps the base's frame; members keep their pose relative to it. Saved at
@@ -433,7 +503,14 @@ class AssemblyRunner:
             # a port that can plan ahead picks the arm whose pick *and* place are feasible (grasps fix the hold)
             plan_transfer = getattr(self.port, "plan_transfer", None)
             if plan_transfer:
-                arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
+                try:
+                    arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
+                except StepFailure as e:
+                    # one arm may reach the part and the other its slot: set it down where both can
+                    if e.reason not in ("no_path", "no_grasp") or not self._hand_over(k, total, c, arms, variants,
+                                                                                       base, targets, poses):
+                        raise
+                    arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
             else:
                 arm = arms[0]
             self.progress(k - 1, total, "pick", f"step {k}: {arm} picks {c.id}")
