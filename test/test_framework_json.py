@@ -2,19 +2,16 @@
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from std_msgs.msg import String
 
 from m2s_ros.core.schemas import SchemaError, parse_json, validate
 from m2s_ros.ros.client import RosClient
 from m2s_ros.ros.framework import JsonServiceError, M2SNode, dumps
+from m2s_ros.ros.testing import spun_node
 
 DOMAIN = 30
 
@@ -37,19 +34,8 @@ class _EchoNode(M2SNode):
 
 @pytest.fixture(scope="module")
 def echo():
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    node = _EchoNode(context=ctx)
-    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
-    ex.add_node(node)
-    t = threading.Thread(target=ex.spin, daemon=True)
-    t.start()
-    client = RosClient(domain_id=DOMAIN)
-    yield node, client
-    client.close()
-    ex.shutdown(timeout_sec=1.0)
-    node.destroy_node()
-    rclpy.shutdown(context=ctx)
+    with spun_node(lambda ctx: _EchoNode(context=ctx), DOMAIN) as node, RosClient(domain_id=DOMAIN) as client:
+        yield node, client
 
 
 def _traj(n: int, names=("j1",)) -> dict:

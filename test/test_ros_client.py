@@ -1,17 +1,13 @@
 """RosClient keeps answering while topics are read and services called in a tight loop (ros2/rclpy#1206 race)."""
 from __future__ import annotations
 
-import threading
-
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from m2s_ros.ros.client import RosClient
 from m2s_ros.ros.framework import QOS_LATCHED, QOS_SENSOR, M2SNode
+from m2s_ros.ros.testing import spun_node
 
 DOMAIN = 29
 
@@ -34,18 +30,8 @@ class _FastPublisher(M2SNode):
 
 @pytest.fixture(scope="module")
 def fast():
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    node = _FastPublisher(context=ctx)
-    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
-    ex.add_node(node)
-    threading.Thread(target=ex.spin, daemon=True).start()
-    client = RosClient(domain_id=DOMAIN)
-    yield client
-    client.close()
-    ex.shutdown(timeout_sec=1.0)
-    node.destroy_node()
-    rclpy.shutdown(context=ctx)
+    with spun_node(lambda ctx: _FastPublisher(context=ctx), DOMAIN), RosClient(domain_id=DOMAIN) as client:
+        yield client
 
 
 def test_reads_and_calls_in_a_loop_keep_getting_answers(fast):

@@ -4,7 +4,11 @@ from __future__ import annotations
 import contextlib
 import threading
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
 
 from m2s_ros.ros.client import RosClient
 from m2s_ros.ros.orchestrator import Orchestrator
@@ -42,3 +46,20 @@ def running_cell(
         orch.stop()
         if supervisor:
             supervisor.join(timeout=5.0)
+
+
+@contextlib.contextmanager
+def spun_node(make_node: Callable[[Context], Any], domain_id: int) -> Iterator[Any]:
+    """A node built by `make_node(context)` in this process, spun by a background executor in `domain_id`."""
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    node = make_node(ctx)
+    executor = MultiThreadedExecutor(num_threads=2, context=ctx)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    try:
+        yield node
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
