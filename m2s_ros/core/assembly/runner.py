@@ -70,7 +70,8 @@ class CellPort(Protocol):
 
     def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None: ...
 
-    # optional: plan_transfer(arms, body, target_variants, mating) -> (arm, chosen target), planning ahead
+    # optional: plan_transfer(arms, body, target_variants, mating, at=None) -> (arm, chosen target), planning
+    # ahead (with `at`: as if the body lay there, nothing kept); go_home(arm): out of the other arm's way
 
     def fasten(self, body: Body, to: Body) -> None: ...
 
@@ -340,7 +341,7 @@ class AssemblyRunner:
         return [T for _, T in scored[:max_spots]]
 
     def _hand_over(self, k: int, total: int, c: Body, arms: list[str], variants: list[np.ndarray], base: Body,
-                   targets: dict[str, np.ndarray], poses: dict[str, np.ndarray]) -> bool:
+                   poses: dict[str, np.ndarray]) -> bool:
         """Set `c` down on a free spot from which an arm can take it to its slot, with an arm that can reach it
         now. True when done (the caller plans the transfer again); False when no spot works."""
         if self.table_xy is None or len(arms) < 2:
@@ -508,7 +509,7 @@ class AssemblyRunner:
                 except StepFailure as e:
                     # one arm may reach the part and the other its slot: set it down where both can
                     if e.reason not in ("no_path", "no_grasp") or not self._hand_over(k, total, c, arms, variants,
-                                                                                       base, targets, poses):
+                                                                                       base, poses):
                         raise
                     arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
             else:
