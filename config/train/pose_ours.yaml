@@ -27,7 +27,7 @@ train:
   lr: 3.0e-4                   # measured best of 1e-3 / 3e-4 on a 200-step fit (ours and mean_max alike)
   weight_decay: 1.0e-4
   warmup_steps: 150
-  time_budget_min: 78          # minutes of training steps on one core; the cosine follows this clock
+  time_budget_min: 78          # minutes on one core; the cosine follows this clock (shipped: --resume to 148)
   max_steps: null
   grad_clip: 1.0
   log_every: 20
