@@ -93,7 +93,7 @@ motion_planner:
         table_clearance: 0.004            # m
         edge_tilts: [0.0]                 # rad; add e.g. 0.6 to also take overhanging board edges from above
       trajectory_dt: 0.02                 # s between trajectory points
-      speed_scale: 1.0                    # fraction of the velocity limits (accelerations scale with its square)
+      speed_scale: 0.7                    # fraction of the velocity limits (accelerations scale with its square); below 1: the sim arm trailed full-speed trajectories into parts
       cartesian_step: 0.005               # m between IK points on straight tool motions
       max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
       free_padding: 0.02                  # m kept from parts and the other arm on free motions (else planned without)
