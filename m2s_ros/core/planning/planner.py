@@ -302,7 +302,7 @@ class MotionPlanner:
                           "path_length": path_length(res.path), "checks": res.n_checks}
 
     def _free_motion(self, arm: str, q0: np.ndarray, q1: np.ndarray,
-                     checker_for: Callable[[float], Any]) -> tuple[np.ndarray, dict, Trajectory, Any]:
+                     checker_for: Callable[[float], Any]) -> tuple[np.ndarray, dict, Trajectory]:
         """A free path and its trajectory, keeping `free_padding` from parts and the other arm where it can."""
         last: _Fail | None = None
         for pad in ([self.free_padding, 0.0] if self.free_padding > 0 else [0.0]):
@@ -312,7 +312,7 @@ class MotionPlanner:
                 traj = self._trajectory(path, checker)
                 self._count(checker)
                 st["padding"] = pad
-                return path, st, traj, checker
+                return path, st, traj
             except _Fail as f:
                 self._count(checker)
                 last = f
@@ -326,8 +326,8 @@ class MotionPlanner:
         try:
             self._arm(arm)
             held = scene.holding.get(arm)
-            checker = self._checker(arm, scene, held=held,
-                                    gripper=gripper_drive_for_width(held.width, self.limits) if held else None)
+            grip = gripper_drive_for_width(held.width, self.limits) if held else None
+            checker = self._checker(arm, scene, held=held, gripper=grip)
             q0 = np.asarray(q_start, float)
             if goal_joints is not None:
                 q1 = np.asarray(goal_joints, float)
@@ -335,8 +335,7 @@ class MotionPlanner:
                 q1 = self._ik(arm, goal_pose, q0, checker)
             else:
                 raise _Fail("invalid_request", "give goal_joints or goal_pose")
-            grip = gripper_drive_for_width(held.width, self.limits) if held else None
-            path, st, traj, _ = self._free_motion(
+            path, st, traj = self._free_motion(
                 arm, q0, q1, lambda pad: self._checker(arm, scene, held=held, gripper=grip, padding=pad))
             self._count(checker)
             st.update(total_ms=1e3 * (time.perf_counter() - t0), duration=traj.duration, bound=traj.bound)
@@ -388,7 +387,7 @@ class MotionPlanner:
             for _, g, q_pre in ranked:
                 try:
                     free = self._checker(arm, scene)
-                    path, st, approach, _ = self._free_motion(
+                    path, st, approach = self._free_motion(
                         arm, q0, q_pre, lambda pad: self._checker(arm, scene, padding=pad))
                     # Descent: the open fingers straddle the part; nothing may touch.
                     down = self._straight(arm, q_pre, g.pre_grasp(gs.approach_distance), g.T_world_tool, free)
@@ -432,7 +431,7 @@ class MotionPlanner:
             scene_c = PlanningScene(scene.parts, scene.arm_states, scene.arm_motions, {**scene.holding, arm: held})
             carry_checker = self._checker(arm, scene_c, held=held, gripper=closed)
             q_pre = self._ik(arm, T_pre, q0, carry_checker)
-            path, st, carry, _ = self._free_motion(
+            path, st, carry = self._free_motion(
                 arm, q0, q_pre, lambda pad: self._checker(arm, scene_c, held=held, gripper=closed, padding=pad))
             # Insertion: the held part may touch its mating parts, and the table when it comes to rest on it.
             allowed = {frozenset((held.part, m)) for m in mating}
