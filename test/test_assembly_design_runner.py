@@ -205,3 +205,32 @@ def test_a_leg_seen_where_its_fastened_twin_stands_is_not_a_failed_verification(
     assert [e["event"] for e in events].count("verify_twin") >= 1
     lost = _runner(tmp_path, TwinConfusedCell(meshes, design, lost=True), meshes, name="lost").run()
     assert lost["failed"]["reason"].startswith("verify_failed"), lost["failed"]
+
+
+class PressedBaseCell(DesignCell):
+    """A part pressed in pushes the clamped seat 5 mm aside; the world fastens it at its design pose relative to the
+    seat as it then was, says where that was (base_pose), and the clamp pulls the seat back with the part."""
+
+    PUSH = make_pose((0.005, 0.0, 0.0))
+
+    def fasten(self, body, to):
+        seat = self.world[to.id]
+        self.world[to.id] = self.PUSH @ seat
+        out = super().fasten(body, to)
+        out["base_pose"] = self.world[to.id].copy()
+        self.world[to.id] = seat  # sprung back, and the fastened part with it
+        self.world[body.id] = invert(self.PUSH) @ self.world[body.id]
+        return out
+
+
+def test_a_part_is_merged_at_its_design_relation_to_the_base_even_when_pressing_moved_the_base(tmp_path, meshes,
+                                                                                              design):
+    cell = PressedBaseCell(meshes, design)
+    r = _runner(tmp_path, cell, meshes)
+    r.run_step(r.steps[0], len(r.steps))
+    base = r.bodies["p0"]
+    assert sorted(base.parts) == [0, 1, 2]
+    for leg in (1, 2):  # where the merged offsets put the leg is where it is, up to its symmetry
+        legs = design.parts[f"p{leg}"].symmetries
+        err = min(pose_error(cell.world["p0"] @ base.offsets[leg] @ S, cell.world[f"p{leg}"])[0] for S in legs)
+        assert err < 1e-6, (leg, err)

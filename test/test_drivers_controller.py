@@ -144,3 +144,23 @@ def test_lost_state_aborts_execution(rig):
     transport.latest_state = real  # state back: the driver recovers by itself
     time.sleep(0.1)
     assert ctl.state == DriverState.IDLE
+
+
+def test_guarded_move_holds_where_it_meets_the_table(rig):
+    """An insertion is executed guarded: a guarded move that meets nothing reaches its goal; driven into the table,
+    the arm stops where it is resisted and holds (ok, contact) instead of pressing on."""
+    world, lock, ctl = rig
+    above = ARM.home + np.array([0.3, 0.3, 0.0, 0.0, 0.0, 0.0])
+    r = ctl.execute(smooth(ARM.home, above, T=4.0, n=21), guarded=True)
+    assert r.ok and not r.contact and r.final_error < 0.01, r
+    into_table = ARM.home + np.array([0.3, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
+    r = ctl.execute(smooth(above, into_table, T=8.0, n=41), guarded=True)
+    assert r.ok and r.contact, r
+    time.sleep(0.5)
+    with lock:
+        q_a = world.joint_states("left_arm").positions.copy()
+    assert into_table[1] - q_a[1] > 0.05  # stopped short of the goal
+    time.sleep(0.3)
+    with lock:
+        q_b = world.joint_states("left_arm").positions.copy()
+    assert abs(q_b[1] - q_a[1]) < 1e-3  # and holds there: no further push towards the goal

@@ -10,7 +10,7 @@ With backend `xarm` an unreachable or dropped arm does not end the node: the bac
 and health stays true (the node is in service; the arm is not), so the cell comes up and stays up.
 
 Parameters: PARAMS below (types, defaults, descriptions; `m2s param describe left_arm_driver NAME`); config/cell.yaml's
-driver sections only override them. `goal_tolerance` and `gil_switch_interval` may change at run time.
+driver sections only override them. `goal_tolerance`, `contact_error` and `gil_switch_interval` may change at run time.
 """
 from __future__ import annotations
 
@@ -47,6 +47,8 @@ PARAMS = (
     ParamSpec("state_hz", 60.0, "rate of /<arm>/joint_states", range=(1.0, 1000.0)),
     ParamSpec("goal_tolerance", 0.01, "rad, largest joint error at which an executed trajectory counts as arrived; "
               "applies from the next check", range=(1e-4, 0.5), live=True),
+    ParamSpec("contact_error", 0.003, "rad: a guarded execute (an insertion) stops and holds once the arm trails its "
+              "reference by this much, i.e. something resists it", range=(1e-4, 0.5), live=True),
     ParamSpec("gil_switch_interval", 0.0005, "s, Python's GIL hand-over interval (sys.setswitchinterval): the control "
               "thread must get the GIL soon after it wakes (Python's default is 5 ms)", range=(1e-5, 0.1), live=True),
     ParamSpec("xarm_ip", "", "backend xarm: the arm's controller address"),
@@ -123,7 +125,8 @@ class ArmDriverNode(M2SNode):
         self.joint_names = self.cell.arms[self.arm].joint_names
         self.gripper_name = f"{self.arm.split('_')[0]}_gripper"
         backend = make_backend(self, self.backend_kind, self.arm)
-        self.controller = ArmController(backend, self.cell.limits, p["control_hz"], goal_tolerance=p["goal_tolerance"])
+        self.controller = ArmController(backend, self.cell.limits, p["control_hz"], goal_tolerance=p["goal_tolerance"],
+                                        contact_error=p["contact_error"])
         self._connected: bool | None = None  # last connection state logged
         self.controller.start(wait_state_s=0.0)  # state arrives once the executor spins
 
@@ -143,6 +146,8 @@ class ArmDriverNode(M2SNode):
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         if "goal_tolerance" in changes:  # read by the control loop at every arrival check
             self.controller.goal_tolerance = float(changes["goal_tolerance"])
+        if "contact_error" in changes:
+            self.controller.contact_error = float(changes["contact_error"])
         if "gil_switch_interval" in changes:
             sys.setswitchinterval(float(changes["gil_switch_interval"]))
 
@@ -204,7 +209,7 @@ class ArmDriverNode(M2SNode):
         try:
             traj = trajectory_from_json(req["trajectory"])
             timeout = check_number(req["timeout"], "timeout", 1e-3, 3600.0) if "timeout" in req else None
-            result = self.controller.execute(traj, timeout=timeout)
+            result = self.controller.execute(traj, timeout=timeout, guarded=bool(req.get("guarded", False)))
         except TrajectoryRejected as e:
             raise JsonServiceError(f"trajectory_{e.code}", e.reason) from e
         if not result.ok:

@@ -30,7 +30,7 @@ from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure
 from m2s_ros.core.cell_config import REPO_ROOT
-from m2s_ros.core.geometry import pose_from_json, pose_to_json
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json
 from m2s_ros.core.perception import imaging
 from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, ParamSpec, pose_array, run_node
 
@@ -93,9 +93,13 @@ class RosCellPort:
         if traj and len(traj["points"]) > 1:
             self._execute(arm, traj)
 
-    def _execute(self, arm: str, trajectory: dict[str, Any]) -> None:
+    def _execute(self, arm: str, trajectory: dict[str, Any], guarded: bool = False) -> dict[str, Any]:
+        """Run a trajectory on `arm`; `guarded` (an insertion): the arm stops and holds where it meets resistance."""
+        req: dict[str, Any] = {"trajectory": trajectory}
+        if guarded:
+            req["guarded"] = True
         try:
-            self._json(f"/{arm}/execute", {"trajectory": trajectory}, timeout=120.0)
+            return self._json(f"/{arm}/execute", req, timeout=120.0)
         except JsonServiceError as e:
             if self.node.cancel_requested():
                 raise Cancelled() from e
@@ -239,7 +243,11 @@ class RosCellPort:
         self._execute(arm, self._trajectory(plan, "carry"))
         insert = self._trajectory(plan, "insert")
         if insert:
-            self._execute(arm, insert)
+            # into contact: a part that meets its mate early (its grasp a few mm off) rests there for the world's
+            # judgement instead of being pressed on
+            res = self._execute(arm, insert, guarded=True)
+            if res.get("contact"):
+                self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""))
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
     def _sim_id(self, body_id: str) -> str:
@@ -291,10 +299,16 @@ class RosCellPort:
         out: dict[str, Any] = {"judge": "world", "matches": bool(design["ok"]) if design else None, "sim_part": part,
                                "sim_to": other, "position_error": design.get("position_error"),
                                "angle_error": design.get("angle_error"), "slot": design.get("slot")}
+        meshes = self.prepared.item.meshes
         if len(body.parts) == 1:
             # the held sim part may be another of the identical parts: the same shape elsewhere in its mesh frame
             out["pose"] = identity.pose_as_part(pose_from_json(rep["pose"]), identity.part_of(part), body.parts[0],
-                                                self.prepared.item.meshes)
+                                                meshes)
+        q = identity.part_of(to.id)
+        if rep.get("to_pose") and q in to.offsets:
+            # where the base was when the part went in (pressing may have moved it): the fastened relation
+            T_q = identity.pose_as_part(pose_from_json(rep["to_pose"]), identity.part_of(other), q, meshes)
+            out["base_pose"] = T_q @ invert(to.offsets[q])
         return out
 
     def release(self, arm: str) -> None:

@@ -383,6 +383,7 @@ class CellSimNode(M2SNode):
         design pose, or refused `off_target` with the measured error and nothing fastened."""
         with self.lock:
             try:
+                to_pose = self.world.part_pose(req["to"]) if req["to"] not in ("world", "table") else None
                 judgement = self.world.fasten(req["part"], req["to"])
                 pose = self.world.part_pose(req["part"])
             except OffTarget as e:
@@ -390,6 +391,8 @@ class CellSimNode(M2SNode):
             except (KeyError, ValueError) as e:
                 raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
         out: dict[str, Any] = {"part": req["part"], "to": req["to"], "pose": pose_to_json(pose)}
+        if to_pose is not None:  # the part was pushed into it: the relation is what was fastened, not the world pose
+            out["to_pose"] = pose_to_json(to_pose)
         if judgement is not None:
             out["design"] = judgement.to_json()
         return out

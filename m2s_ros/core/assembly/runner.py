@@ -90,7 +90,7 @@ class CellPort(Protocol):
     def fasten(self, body: Body, to: Body) -> dict[str, Any] | None:
         """Join `body` to `to`. A port with `judges_insertion = True` lets the world judge: it returns {judge,
         matches, position_error (m), angle_error (rad), slot?, pose? (T_world of the body's frame at the design
-        pose)} or raises StepFailure("off_target", ..., details) with nothing fastened."""
+        pose), base_pose? (T_world of `to`'s frame at that moment)} or raises StepFailure("off_target", ..., details) with nothing fastened."""
 
     def release(self, arm: str) -> None: ...
 
@@ -429,7 +429,10 @@ class AssemblyRunner:
         except StepFailure as e:
             if e.details:
                 self._record_design(k, c, base, e.details, matches=False)
-            self.port.release(arm)
+            try:
+                self.port.release(arm)
+            except StepFailure as r:  # the world's verdict is the step's reason; the arm's trouble goes on record
+                self.record.event("release_failed", step=k, arm=arm, reason=f"{r.reason}: {r.message}")
             raise
         self.port.release(arm)
         entry = self._record_design(k, c, base, judged, matches=judged.get("matches"))
@@ -459,7 +462,13 @@ class AssemblyRunner:
             # perception cannot tell identical parts apart: what it called c is c's twin, already in the base, where
             # the twin was fastened; the world's verdict on c stands
             self.record.event("verify_twin", step=k, part=c.id, seen_as=twin, error_mm=round(dp * 1000, 1))
-        self._merge(c, base, invert(T_world_base) @ achieved)  # fastened at its design pose
+        # fastened at its design pose relative to the base where the world says the base then was (pressing may
+        # have moved it), in the symmetric variant of the base's frame that the cell has been using
+        T_base = T_world_base
+        if judged.get("base_pose") is not None:
+            T_base = min((judged["base_pose"] @ S for S in self.base_variants(base)),
+                         key=lambda T: sum(w * e for w, e in zip((1.0, 0.1), pose_error(T, T_world_base))))
+        self._merge(c, base, invert(T_base) @ achieved)
 
     def _twin_at(self, c: Body, base: Body, T_world_base: np.ndarray, T_seen: np.ndarray) -> str | None:
         """The part of `base` identical to one-part body `c` whose place `c` was seen at (centroids within the

@@ -18,6 +18,8 @@ from m2s_ros.core.drivers.trajectory_validation import Trajectory, TrajectoryRej
 
 log = logging.getLogger(__name__)
 
+FOLLOW_LAG_S = 0.12  # s an arm may trail its reference (tracker, motor, state transport) without being resisted
+
 
 @dataclass
 class ExecutionResult:
@@ -27,10 +29,11 @@ class ExecutionResult:
     duration: float  # wall seconds from start to done
     stopped: bool = False
     message: str = ""
+    contact: bool = False  # a guarded move that stopped where something resisted it (ok: that is its purpose)
 
     def to_json(self) -> dict[str, Any]:
         return {"final_error": self.final_error, "max_tracking_error": self.max_tracking_error,
-                "duration": self.duration, "stopped": self.stopped, "message": self.message}
+                "duration": self.duration, "stopped": self.stopped, "message": self.message, "contact": self.contact}
 
 
 @dataclass
@@ -42,6 +45,9 @@ class _Job:
     max_err: float = 0.0
     settle_since: float | None = None
     result: ExecutionResult | None = None
+    guarded: bool = False
+    stalled: int = 0  # consecutive cycles a guarded move has been stalled
+    start_lag: float = 0.0  # how far off its first point the arm started (the last move's residual)
 
 
 class ArmController:
@@ -55,6 +61,7 @@ class ArmController:
         goal_tolerance: float = 0.01,
         settle_timeout: float = 2.0,
         start_tolerance: float = 0.05,
+        contact_error: float = 0.003,
     ):
         self.backend = backend
         self.limits = limits
@@ -62,6 +69,7 @@ class ArmController:
         self.goal_tolerance = goal_tolerance
         self.settle_timeout = settle_timeout
         self.start_tolerance = start_tolerance
+        self.contact_error = contact_error  # rad of tracking error that a guarded move reads as contact
         self.tracker = JerkLimitedTracker(limits, self.dt)
         self._lock = threading.Lock()
         self._job: _Job | None = None
@@ -111,8 +119,10 @@ class ArmController:
     def busy(self) -> bool:
         return self._job is not None
 
-    def submit(self, traj: Trajectory) -> _Job:
-        """Validate against the present state and start; raises TrajectoryRejected (nothing moves)."""
+    def submit(self, traj: Trajectory, guarded: bool = False) -> _Job:
+        """Validate against the present state and start; raises TrajectoryRejected (nothing moves). `guarded`: a
+        move into contact (an insertion): once the arm trails its reference by `contact_error`, something resists,
+        and the arm holds where it is instead of pushing on (the result says `contact`)."""
         reading = self.backend.read_state()
         if reading is None:
             raise TrajectoryRejected("no_state", "no joint state from the arm: cannot check continuity")
@@ -126,20 +136,35 @@ class ArmController:
             if self.state == DriverState.STOPPED:
                 self.backend.resume()
             self.tracker.reset(reading.positions)
-            job = _Job(checked, reading.positions.copy())
+            job = _Job(checked, reading.positions.copy(), guarded=bool(guarded))
+            if guarded:
+                job.start_lag = float(np.max(np.abs(reading.positions - checked.positions[0])))
             job.t0 = time.monotonic()
             self._job = job
             self.state, self.error, self.message = DriverState.MOVING, ErrorCode.OK, ""
         return job
 
-    def execute(self, traj: Trajectory, timeout: float | None = None) -> ExecutionResult:
-        """Validate, run, and wait until done (or stopped)."""
-        job = self.submit(traj)
+    def execute(self, traj: Trajectory, timeout: float | None = None, guarded: bool = False) -> ExecutionResult:
+        """Validate, run, and wait until done (or stopped); `guarded` as in `submit`, from rest."""
+        if guarded:
+            self._settle(traj.positions[0])
+        job = self.submit(traj, guarded=guarded)
         limit = timeout if timeout is not None else traj.duration + self.settle_timeout + 5.0
         if not job.done.wait(limit):
             self.stop()
             job.done.wait(1.0)
         return job.result or ExecutionResult(False, float("nan"), job.max_err, limit, True, "timed out")
+
+    def _settle(self, q0: np.ndarray, speed: float = 0.01) -> None:
+        """Wait (at most settle_timeout) until the arm rests near `q0`: a guarded move reads its lag as contact, and
+        the last move's settling would read as lag."""
+        t_end = time.monotonic() + self.settle_timeout
+        while time.monotonic() < t_end:
+            r = self.last_reading
+            if (r is not None and self._job is None and np.max(np.abs(r.velocities)) < speed
+                    and np.max(np.abs(r.positions - q0)) < 0.5 * self.contact_error):
+                return
+            time.sleep(self.dt)
 
     def stop(self, timeout: float = 1.0) -> float:
         """Abort any motion and hold; returns seconds until the loop acted (at most about one cycle)."""
@@ -167,14 +192,14 @@ class ArmController:
         self.state = DriverState.STOPPED
         log.info("stopped, holding %s", np.round(q, 4).tolist())
 
-    def _finish(self, ok: bool, message: str, stopped: bool = False) -> None:
+    def _finish(self, ok: bool, message: str, stopped: bool = False, contact: bool = False) -> None:
         with self._lock:
             job, self._job = self._job, None
         if job is None:
             return
         r = self.last_reading
         err = float(np.max(np.abs(r.positions - job.traj.goal))) if r is not None else float("nan")
-        job.result = ExecutionResult(ok, err, job.max_err, time.monotonic() - job.t0, stopped, message)
+        job.result = ExecutionResult(ok, err, job.max_err, time.monotonic() - job.t0, stopped, message, contact)
         self.last_result = job.result
         if self.state == DriverState.MOVING:
             self.state = DriverState.IDLE
@@ -232,7 +257,14 @@ class ArmController:
         self.backend.send_joint_setpoint(q_set, dq_set)
         # tracking error: the measured position against the reference at the time it was measured
         q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
-        job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_then))))
+        lag = float(np.max(np.abs(reading.positions - q_then)))
+        job.max_err = max(job.max_err, lag)
+        if job.guarded and self._stalled(job, reading.stamp - job.t0, reading.positions):
+            # resisted: hold the measured position (a position-controlled arm would otherwise press on at full force)
+            self.tracker.reset(reading.positions)
+            self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
+            self._finish(True, f"stopped on contact ({lag:.4f} rad behind)", contact=True)
+            return
         if t >= job.traj.duration and reached:
             err = float(np.max(np.abs(reading.positions - job.traj.goal))) if reading is not None else np.inf
             if err <= self.goal_tolerance:
@@ -241,6 +273,14 @@ class ArmController:
             job.settle_since = job.settle_since or now
             if now - job.settle_since > self.settle_timeout:
                 self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
+
+    def _stalled(self, job: _Job, t_meas: float, q: np.ndarray) -> bool:
+        """Contact, for 3 cycles: the arm is `contact_error` (plus what it started off by) from every point its
+        reference passed in the last FOLLOW_LAG_S: an arm that follows late is not resisted, one held back is."""
+        lag = min(float(np.max(np.abs(q - sample(job.traj, max(0.0, t_meas - d), job.start_q)[0])))
+                  for d in np.linspace(0.0, FOLLOW_LAG_S, 7))
+        job.stalled = job.stalled + 1 if lag > self.contact_error + job.start_lag else 0
+        return job.stalled >= 3
 
     # -- reporting ------------------------------------------------------------------------------------------
     def loop_stats(self) -> dict[str, float]:

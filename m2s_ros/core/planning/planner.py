@@ -158,6 +158,8 @@ class MotionPlanner:
         self.cart_step = float(params.get("cartesian_step", 0.005))
         self.max_joint_jump = float(params.get("max_joint_jump", 0.2))
         self.preplace = float(params.get("preplace_distance", 0.08))
+        # tool speed cap on insertions (m/s): the guarded insertion stops on contact within a control cycle or two
+        self.insert_speed = float(params.get("insert_speed", 0.03))
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
         self.ik_seeds = int(params.get("ik_seeds", 8))
         self.max_grasp_attempts = int(params.get("max_grasp_attempts", 24))
@@ -270,12 +272,14 @@ class MotionPlanner:
             raise _Fail("straight_path_in_collision", "the straight tool motion collides")
         return path
 
-    def _trajectory(self, path: np.ndarray, checker, straight: bool = False) -> Trajectory:
-        """Time-optimal along the path when the smoothed spline stays collision-free, else stop-at-corner Ruckig."""
+    def _trajectory(self, path: np.ndarray, checker, straight: bool = False, speed: float | None = None) -> Trajectory:
+        """Time-optimal along the path when the smoothed spline stays collision-free, else stop-at-corner Ruckig.
+        `speed`: a fraction of the velocity limits other than the planner's."""
+        scale = self.speed if speed is None else speed
         traj = None
         if len(path) >= 2:
             try:
-                cand = enforce_limits(time_optimal(path, self.limits, dt=self.dt, scale=self.speed,
+                cand = enforce_limits(time_optimal(path, self.limits, dt=self.dt, scale=scale,
                                                    densify_step=0.02 if straight else 0.05), self.limits)
                 fine = cand.q[:0]
                 # A spline through corners leaves the checked segments: re-check it. Straight tool motions are
@@ -289,11 +293,20 @@ class MotionPlanner:
             except Exception as e:  # noqa: BLE001 - toppra can fail on degenerate paths; the fallback covers it
                 log.debug("toppra failed: %s", e)
         if traj is None:
-            traj = enforce_limits(segments_rest_to_rest(path, self.limits, dt=self.dt, scale=self.speed), self.limits)
+            traj = enforce_limits(segments_rest_to_rest(path, self.limits, dt=self.dt, scale=scale), self.limits)
         bad = check_limits(traj, self.limits)
         if bad:
             raise _Fail("trajectory_limits", "; ".join(bad))
         return traj
+
+    def _slow(self, traj: Trajectory, path: np.ndarray, checker, length: float) -> Trajectory:
+        """`traj` retimed so that the tool's peak speed over its `length` m is about `insert_speed` (a time-optimal
+        profile peaks at about 1.5 times its mean)."""
+        need = 1.5 * length / self.insert_speed if self.insert_speed > 0 else 0.0
+        if traj.duration >= need or traj.duration <= 0:
+            return traj
+        # durations scale as 1 / speed for a velocity-limited profile (accelerations scale with its square)
+        return self._trajectory(path, checker, straight=True, speed=max(0.01, self.speed * traj.duration / need))
 
     def _free_path(self, arm: str, q0: np.ndarray, q1: np.ndarray, checker) -> tuple[np.ndarray, dict]:
         kin = self.kin[arm]
@@ -444,7 +457,7 @@ class MotionPlanner:
                 allowed.add(frozenset((held.part, TABLE_ID)))
             ins_checker = self._checker(arm, scene_c, held=held, gripper=closed, allowed=allowed)
             ins = self._straight(arm, q_pre, T_pre, T_tool_target, ins_checker)
-            insert = self._trajectory(ins, ins_checker, straight=True)
+            insert = self._slow(self._trajectory(ins, ins_checker, straight=True), ins, ins_checker, self.preplace)
             # Released: the part stays at its target; the open gripper backs out along the insertion direction.
             parts_after = dict(scene.parts)
             if held.part in parts_after:
