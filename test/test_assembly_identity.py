@@ -7,7 +7,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from m2s_ros.core.assembly import identity
-from m2s_ros.core.geometry import make_pose, pose_from_rpy, transform_points
+from m2s_ros.core.geometry import invert, make_pose, pose_from_rpy, transform_points
 
 
 def _leg(at=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
@@ -54,13 +54,22 @@ def test_assign_identical_gives_each_part_the_slot_on_its_side_with_its_own_shap
 
 
 def test_resolve_identities_keeps_identical_parts_where_they_are_expected():
-    meshes = {0: trimesh.creation.box((0.3, 0.3, 0.02)), 1: _leg(), 2: _leg()}
+    # two identical legs stored in different places and turned (an assembled item's meshes: corners of a seat)
+    turn = pose_from_rpy((0.0, 0.0, 0.0), (0.0, 0.0, np.pi / 2))
+    leg2 = _leg((0.1, 0.0, 0.1))
+    leg2.apply_transform(turn)
+    meshes = {0: trimesh.creation.box((0.3, 0.3, 0.02)), 1: _leg((0.1, 0.0, 0.1)), 2: leg2}
     expected = {"p0": make_pose([0.0, 0.0, 0.01]), "p1": make_pose([-0.3, 0.2, 0.02]),
-                "p2": make_pose([0.3, 0.2, 0.02])}
-    # perception told the two legs apart the other way round (a few mm off where each was expected)
-    seen = {"p0": expected["p0"], "p1": make_pose([0.302, 0.2, 0.02]), "p2": make_pose([-0.299, 0.2, 0.02])}
+                "p2": make_pose([0.3, 0.2, 0.02]) @ invert(turn)}
+    # perception told the two legs apart the other way round (a few mm off where each was expected): each pose is
+    # in the mesh frame of the id it was given
+    seen = {"p0": expected["p0"], "p1": make_pose([0.302, 0.2, 0.02]),
+            "p2": make_pose([-0.299, 0.2, 0.02]) @ invert(turn)}
     out = identity.resolve_identities(seen, expected, [[1, 2]], meshes, single=["p0", "p1", "p2"])
-    assert np.allclose(out["p1"], seen["p2"]) and np.allclose(out["p2"], seen["p1"])
+    # each id keeps the detection nearest where it was expected, its own shape exactly where that detection is
+    assert _same_place(meshes[1], out["p1"], meshes[2], seen["p2"]) < 1e-6
+    assert _same_place(meshes[2], out["p2"], meshes[1], seen["p1"]) < 1e-6
+    assert _same_place(meshes[1], out["p1"], meshes[1], expected["p1"]) < 0.01
     assert np.allclose(out["p0"], seen["p0"])
     # a leg fastened into another body (not a one-part body) keeps what perception said
     kept = identity.resolve_identities(seen, expected, [[1, 2]], meshes, single=["p0", "p2"])

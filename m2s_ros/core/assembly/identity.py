@@ -102,7 +102,7 @@ def resolve_identities(seen: Mapping[str, np.ndarray], expected: Mapping[str, np
                        single: Iterable[str]) -> dict[str, np.ndarray]:
     """Perception cannot tell identical parts apart: keep each one's identity by where it is expected. Per
     equivalence group, the one-part bodies (`single`) both seen and expected trade the seen poses so that each id
-    gets the detection nearest (3-D centroid distance, Hungarian) to where it was expected."""
+    gets the detection nearest (3-D centroid distance, Hungarian) to where it was expected, in its own mesh frame."""
     single = set(single)
     out = dict(seen)
     for group in equivalence:
@@ -112,7 +112,9 @@ def resolve_identities(seen: Mapping[str, np.ndarray], expected: Mapping[str, np
         centre = np.array([part_centre(meshes[part_of(i)], seen[i]) for i in ids])
         expect = np.array([part_centre(meshes[part_of(i)], expected[i]) for i in ids])
         for r, c in match_nearest(centre, expect):
-            out[ids[c]] = seen[ids[r]]
+            # the detection is in the mesh frame of the id perception gave it; identical parts' meshes are stored
+            # in different places (the assembled item's), so it is re-expressed in the frame of the id it keeps
+            out[ids[c]] = pose_as_part(seen[ids[r]], part_of(ids[r]), part_of(ids[c]), meshes)
     return out
 
 

@@ -18,7 +18,7 @@ from m2s_ros.core.drivers.trajectory_validation import Trajectory, TrajectoryRej
 
 log = logging.getLogger(__name__)
 
-FOLLOW_LAG_S = 0.12  # s an arm may trail its reference (tracker, motor, state transport) without being resisted
+STALL_CYCLES = 5  # control cycles a guarded move must be held back before it counts as contact
 
 
 @dataclass
@@ -259,7 +259,7 @@ class ArmController:
         q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
         lag = float(np.max(np.abs(reading.positions - q_then)))
         job.max_err = max(job.max_err, lag)
-        if job.guarded and self._stalled(job, reading.stamp - job.t0, reading.positions):
+        if job.guarded and self._stalled(job, reading.stamp - job.t0, reading.positions, reading.velocities):
             # resisted: hold the measured position (a position-controlled arm would otherwise press on at full force)
             self.tracker.reset(reading.positions)
             self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
@@ -274,13 +274,16 @@ class ArmController:
             if now - job.settle_since > self.settle_timeout:
                 self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
 
-    def _stalled(self, job: _Job, t_meas: float, q: np.ndarray) -> bool:
-        """Contact, for 3 cycles: the arm is `contact_error` (plus what it started off by) from every point its
-        reference passed in the last FOLLOW_LAG_S: an arm that follows late is not resisted, one held back is."""
-        lag = min(float(np.max(np.abs(q - sample(job.traj, max(0.0, t_meas - d), job.start_q)[0])))
-                  for d in np.linspace(0.0, FOLLOW_LAG_S, 7))
-        job.stalled = job.stalled + 1 if lag > self.contact_error + job.start_lag else 0
-        return job.stalled >= 3
+    def _stalled(self, job: _Job, t_meas: float, q: np.ndarray, dq: np.ndarray) -> bool:
+        """Contact, for STALL_CYCLES: the arm is `contact_error` (plus what it started off by) behind its reference
+        and, while the reference moves, hardly moves along it. Lag alone is not contact: a simulator below real
+        time, or a loaded controller, trails every reference without being resisted."""
+        q_ref, dq_ref = sample(job.traj, max(0.0, t_meas), job.start_q)
+        lag = float(np.max(np.abs(q - q_ref)))
+        v2 = float(dq_ref @ dq_ref)
+        held_back = float(dq @ dq_ref) < 0.25 * v2 if v2 > 1e-8 else float(np.max(np.abs(dq))) < 1e-3
+        job.stalled = job.stalled + 1 if lag > self.contact_error + job.start_lag and held_back else 0
+        return job.stalled >= STALL_CYCLES
 
     # -- reporting ------------------------------------------------------------------------------------------
     def loop_stats(self) -> dict[str, float]:
