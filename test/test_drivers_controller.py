@@ -146,16 +146,28 @@ def test_lost_state_aborts_execution(rig):
     assert ctl.state == DriverState.IDLE
 
 
-def test_guarded_move_holds_where_it_meets_the_table(rig):
+@pytest.mark.parametrize("torques", [True, False])
+def test_guarded_move_holds_where_it_meets_the_table(rig, torques):
     """An insertion is executed guarded: a guarded move that meets nothing reaches its goal; driven into the table,
-    the arm stops where it is resisted and holds (ok, contact) instead of pressing on."""
+    the arm stops where it is resisted and holds (ok, contact) instead of pressing on. Contact is read from the
+    joint torques, or, on a backend without them, from the arm stalling behind its reference."""
     world, lock, ctl = rig
-    above = ARM.home + np.array([0.3, 0.3, 0.0, 0.0, 0.0, 0.0])
+    if not torques:
+        transport = ctl.backend.transport
+        real = transport.latest_state
+
+        def without_torques():
+            r = real()
+            r.efforts = None
+            return r
+
+        transport.latest_state = without_torques
+    above = ARM.home + np.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.0])
     r = ctl.execute(smooth(ARM.home, above, T=4.0, n=21), guarded=True)
     assert r.ok and not r.contact and r.final_error < 0.01, r
-    into_table = ARM.home + np.array([0.3, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
+    into_table = ARM.home + np.array([0.1, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
     r = ctl.execute(smooth(above, into_table, T=8.0, n=41), guarded=True)
-    assert r.ok and r.contact, r
+    assert r.ok and r.contact and ("torque" in r.message) == torques, r
     time.sleep(0.5)
     with lock:
         q_a = world.joint_states("left_arm").positions.copy()

@@ -10,7 +10,7 @@ With backend `xarm` an unreachable or dropped arm does not end the node: the bac
 and health stays true (the node is in service; the arm is not), so the cell comes up and stays up.
 
 Parameters: PARAMS below (types, defaults, descriptions; `m2s param describe left_arm_driver NAME`); config/cell.yaml's
-driver sections only override them. `goal_tolerance`, `contact_error` and `gil_switch_interval` may change at run time.
+driver sections only override them. `goal_tolerance`, `contact_torque`, `contact_error` and `gil_switch_interval` may change at run time.
 """
 from __future__ import annotations
 
@@ -47,8 +47,11 @@ PARAMS = (
     ParamSpec("state_hz", 60.0, "rate of /<arm>/joint_states", range=(1.0, 1000.0)),
     ParamSpec("goal_tolerance", 0.01, "rad, largest joint error at which an executed trajectory counts as arrived; "
               "applies from the next check", range=(1e-4, 0.5), live=True),
-    ParamSpec("contact_error", 0.003, "rad: a guarded execute (an insertion) stops and holds once the arm trails its "
-              "reference by this much, i.e. something resists it", range=(1e-4, 0.5), live=True),
+    ParamSpec("contact_torque", 15.0, "N m: a guarded execute (an insertion) stops and holds once a joint's torque has "
+              "changed this much since it started, i.e. something resists it (backends that measure torques)",
+              range=(0.01, 500.0), live=True),
+    ParamSpec("contact_error", 0.003, "rad: a guarded execute on a backend without torques stops once the arm trails "
+              "its reference by this much and hardly moves along it", range=(1e-4, 0.5), live=True),
     ParamSpec("gil_switch_interval", 0.0005, "s, Python's GIL hand-over interval (sys.setswitchinterval): the control "
               "thread must get the GIL soon after it wakes (Python's default is 5 ms)", range=(1e-5, 0.1), live=True),
     ParamSpec("xarm_ip", "", "backend xarm: the arm's controller address"),
@@ -81,8 +84,11 @@ class RosSimTransport:
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
             return  # a broken reading must not become the controller's start
         grip = float(msg.position[-1]) if len(names) > 6 else 0.0
+        eff = np.array([msg.effort[i] for i in idx]) if len(msg.effort) == len(names) else None
+        if eff is not None and not np.all(np.isfinite(eff)):
+            eff = None
         with self._lock:
-            self._latest = JointReading(pos, vel, grip, time.monotonic())
+            self._latest = JointReading(pos, vel, grip, time.monotonic(), efforts=eff)
 
     def send_command(self, positions: list[float], velocities: list[float]) -> None:
         msg = JointState()
@@ -126,7 +132,7 @@ class ArmDriverNode(M2SNode):
         self.gripper_name = f"{self.arm.split('_')[0]}_gripper"
         backend = make_backend(self, self.backend_kind, self.arm)
         self.controller = ArmController(backend, self.cell.limits, p["control_hz"], goal_tolerance=p["goal_tolerance"],
-                                        contact_error=p["contact_error"])
+                                        contact_error=p["contact_error"], contact_torque=p["contact_torque"])
         self._connected: bool | None = None  # last connection state logged
         self.controller.start(wait_state_s=0.0)  # state arrives once the executor spins
 
@@ -148,6 +154,8 @@ class ArmDriverNode(M2SNode):
             self.controller.goal_tolerance = float(changes["goal_tolerance"])
         if "contact_error" in changes:
             self.controller.contact_error = float(changes["contact_error"])
+        if "contact_torque" in changes:
+            self.controller.contact_torque = float(changes["contact_torque"])
         if "gil_switch_interval" in changes:
             sys.setswitchinterval(float(changes["gil_switch_interval"]))
 

@@ -40,12 +40,14 @@ class DriverError(RuntimeError):
 
 @dataclass
 class JointReading:
-    """One state sample: positions (rad), velocities (rad/s, zeros when unknown), gripper fraction."""
+    """One state sample: positions (rad), velocities (rad/s, zeros when unknown), gripper fraction, and the joint
+    torques (N m) where the backend measures them (None otherwise)."""
 
     positions: np.ndarray
     velocities: np.ndarray
     gripper: float
     stamp: float = field(default_factory=time.monotonic)
+    efforts: np.ndarray | None = None
 
 
 @dataclass

@@ -19,6 +19,7 @@ from m2s_ros.core.drivers.trajectory_validation import Trajectory, TrajectoryRej
 log = logging.getLogger(__name__)
 
 STALL_CYCLES = 5  # control cycles a guarded move must be held back before it counts as contact
+GUARD_FRACTION = 0.35  # a guarded move watches for contact over its last 35 % of joint travel (an insertion's end)
 
 
 @dataclass
@@ -48,6 +49,8 @@ class _Job:
     guarded: bool = False
     stalled: int = 0  # consecutive cycles a guarded move has been stalled
     start_lag: float = 0.0  # how far off its first point the arm started (the last move's residual)
+    start_torque: np.ndarray | None = None  # joint torques at rest when it started (guarded moves)
+    travel: float = 0.0  # largest joint travel of the move (guarded moves)
 
 
 class ArmController:
@@ -62,6 +65,7 @@ class ArmController:
         settle_timeout: float = 2.0,
         start_tolerance: float = 0.05,
         contact_error: float = 0.003,
+        contact_torque: float = 15.0,
     ):
         self.backend = backend
         self.limits = limits
@@ -69,7 +73,8 @@ class ArmController:
         self.goal_tolerance = goal_tolerance
         self.settle_timeout = settle_timeout
         self.start_tolerance = start_tolerance
-        self.contact_error = contact_error  # rad of tracking error that a guarded move reads as contact
+        self.contact_error = contact_error  # rad behind a reference it hardly follows: contact (no torques)
+        self.contact_torque = contact_torque  # N m of change in a joint's torque: contact (backends with torques)
         self.tracker = JerkLimitedTracker(limits, self.dt)
         self._lock = threading.Lock()
         self._job: _Job | None = None
@@ -139,6 +144,8 @@ class ArmController:
             job = _Job(checked, reading.positions.copy(), guarded=bool(guarded))
             if guarded:
                 job.start_lag = float(np.max(np.abs(reading.positions - checked.positions[0])))
+                job.start_torque = None if reading.efforts is None else np.asarray(reading.efforts, float).copy()
+                job.travel = float(np.max(np.abs(checked.goal - checked.positions[0])))
             job.t0 = time.monotonic()
             self._job = job
             self.state, self.error, self.message = DriverState.MOVING, ErrorCode.OK, ""
@@ -259,12 +266,13 @@ class ArmController:
         q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
         lag = float(np.max(np.abs(reading.positions - q_then)))
         job.max_err = max(job.max_err, lag)
-        if job.guarded and self._stalled(job, reading.stamp - job.t0, reading.positions, reading.velocities):
-            # resisted: hold the measured position (a position-controlled arm would otherwise press on at full force)
-            self.tracker.reset(reading.positions)
-            self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
-            self._finish(True, f"stopped on contact ({lag:.4f} rad behind)", contact=True)
-            return
+        if job.guarded:
+            hit, what = self._stalled(job, reading.stamp - job.t0, reading)
+            if hit:  # resisted: hold where it is (position control would otherwise press on at full force)
+                self.tracker.reset(reading.positions)
+                self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
+                self._finish(True, f"stopped on contact ({what})", contact=True)
+                return
         if t >= job.traj.duration and reached:
             err = float(np.max(np.abs(reading.positions - job.traj.goal))) if reading is not None else np.inf
             if err <= self.goal_tolerance:
@@ -274,16 +282,27 @@ class ArmController:
             if now - job.settle_since > self.settle_timeout:
                 self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
 
-    def _stalled(self, job: _Job, t_meas: float, q: np.ndarray, dq: np.ndarray) -> bool:
-        """Contact, for STALL_CYCLES: the arm is `contact_error` (plus what it started off by) behind its reference
-        and, while the reference moves, hardly moves along it. Lag alone is not contact: a simulator below real
-        time, or a loaded controller, trails every reference without being resisted."""
+    def _stalled(self, job: _Job, t_meas: float, reading: JointReading) -> tuple[bool, str]:
+        """Contact, for STALL_CYCLES: the arm is `contact_error` (plus what it started off by) behind its reference,
+        and a joint's torque has changed by `contact_torque` since the move started from rest (slow, so its own
+        dynamics change little); without torques, and hardly moving along its reference. Neither sign alone is
+        contact: a loaded simulator trails every reference, a frozen one stalls, and torque readings spike."""
         q_ref, dq_ref = sample(job.traj, max(0.0, t_meas), job.start_q)
-        lag = float(np.max(np.abs(q - q_ref)))
-        v2 = float(dq_ref @ dq_ref)
-        held_back = float(dq @ dq_ref) < 0.25 * v2 if v2 > 1e-8 else float(np.max(np.abs(dq))) < 1e-3
-        job.stalled = job.stalled + 1 if lag > self.contact_error + job.start_lag and held_back else 0
-        return job.stalled >= STALL_CYCLES
+        if np.max(np.abs(job.traj.goal - q_ref)) > GUARD_FRACTION * job.travel:
+            job.stalled = 0  # the part meets its mate only near the goal (its grasp a few mm off)
+            return False, ""
+        lag = float(np.max(np.abs(reading.positions - q_ref)))
+        behind = lag > self.contact_error + job.start_lag
+        if job.start_torque is not None and reading.efforts is not None:
+            d = float(np.max(np.abs(np.asarray(reading.efforts, float) - job.start_torque)))
+            hit, what = behind and d > self.contact_torque, f"{lag:.4f} rad behind, joint torque changed {d:.1f} N m"
+        else:
+            dq = reading.velocities
+            v2 = float(dq_ref @ dq_ref)
+            held_back = float(dq @ dq_ref) < 0.25 * v2 if v2 > 1e-8 else float(np.max(np.abs(dq))) < 1e-3
+            hit, what = behind and held_back, f"{lag:.4f} rad behind"
+        job.stalled = job.stalled + 1 if hit else 0
+        return job.stalled >= STALL_CYCLES, what
 
     # -- reporting ------------------------------------------------------------------------------------------
     def loop_stats(self) -> dict[str, float]:

@@ -111,4 +111,4 @@ class WorldTransport:
     def latest_state(self) -> JointReading | None:
         with self.lock:
             s = self.world.joint_states(self.arm)
-        return JointReading(s.positions, s.velocities, s.gripper_fraction)
+        return JointReading(s.positions, s.velocities, s.gripper_fraction, efforts=np.asarray(s.efforts, float))
