@@ -217,7 +217,7 @@ class PressedBaseCell(DesignCell):
         seat = self.world[to.id]
         self.world[to.id] = self.PUSH @ seat
         out = super().fasten(body, to)
-        out["base_pose"] = self.world[to.id].copy()
+        out["base_part"], out["base_part_pose"] = to.parts[0], self.world[to.id] @ to.offsets[to.parts[0]]
         self.world[to.id] = seat  # sprung back, and the fastened part with it
         self.world[body.id] = invert(self.PUSH) @ self.world[body.id]
         return out
@@ -227,10 +227,10 @@ def test_a_part_is_merged_at_its_design_relation_to_the_base_even_when_pressing_
                                                                                               design):
     cell = PressedBaseCell(meshes, design)
     r = _runner(tmp_path, cell, meshes)
-    r.run_step(r.steps[0], len(r.steps))
+    assert r.run()["steps_done"] == 3
     base = r.bodies["p0"]
-    assert sorted(base.parts) == [0, 1, 2]
-    for leg in (1, 2):  # where the merged offsets put the leg is where it is, up to its symmetry
+    assert sorted(base.parts) == [0, 1, 2, 3, 4]
+    for leg in (1, 2, 3, 4):  # where the merged offsets put the leg is where it is, up to its symmetry
         legs = design.parts[f"p{leg}"].symmetries
         err = min(pose_error(cell.world["p0"] @ base.offsets[leg] @ S, cell.world[f"p{leg}"])[0] for S in legs)
         assert err < 1e-6, (leg, err)

@@ -30,7 +30,7 @@ from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure
 from m2s_ros.core.cell_config import REPO_ROOT
-from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json
+from m2s_ros.core.geometry import pose_from_json, pose_to_json
 from m2s_ros.core.perception import imaging
 from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, ParamSpec, pose_array, run_node
 
@@ -47,6 +47,10 @@ PARAMS = (
               "next /assemble", live=True),
     ParamSpec("cell_backend", "sim", "sim: the simulator judges insertions; anything else (hardware): an operator "
               "confirms each one on /assembly/confirm"),
+    ParamSpec("guarded_insertion", False, "execute insertions guarded (the driver stops where the part meets "
+              "resistance, contact_torque / contact_error) instead of pressing on to the target; off by default: on "
+              "the simulated cell it also stops on the loaded arm's own torque and lag changes (docs/RESULTS.md)",
+              live=True),
 )
 PERSISTED = ("job", "run_root")  # run-time settings a restarted node gets back (crash-only)
 
@@ -243,9 +247,9 @@ class RosCellPort:
         self._execute(arm, self._trajectory(plan, "carry"))
         insert = self._trajectory(plan, "insert")
         if insert:
-            # into contact: a part that meets its mate early (its grasp a few mm off) rests there for the world's
-            # judgement instead of being pressed on
-            res = self._execute(arm, insert, guarded=True)
+            # guarded (guarded_insertion): a part that meets its mate early (its grasp a few mm off) rests there for
+            # the world's judgement instead of being pressed on
+            res = self._execute(arm, insert, guarded=self.node.guarded_insertion)
             if res.get("contact"):
                 self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""))
         self.retreat[arm] = self._trajectory(plan, "retreat")
@@ -306,9 +310,10 @@ class RosCellPort:
                                                 meshes)
         q = identity.part_of(to.id)
         if rep.get("to_pose") and q in to.offsets:
-            # where the base was when the part went in (pressing may have moved it): the fastened relation
-            T_q = identity.pose_as_part(pose_from_json(rep["to_pose"]), identity.part_of(other), q, meshes)
-            out["base_pose"] = T_q @ invert(to.offsets[q])
+            # where the base's part was when the part went in (pressing may have moved it): the fastened relation
+            out["base_part"] = q
+            out["base_part_pose"] = identity.pose_as_part(pose_from_json(rep["to_pose"]), identity.part_of(other), q,
+                                                          meshes)
         return out
 
     def release(self, arm: str) -> None:
@@ -501,6 +506,8 @@ class AssemblyExecutive(M2SNode):
             self.job_ref = str(values["job"])
         if "run_root" in values:
             self.run_root = Path(str(values["run_root"]) or (REPO_ROOT / "runs" / "jobs"))
+        if "guarded_insertion" in values:
+            self.guarded_insertion = bool(values["guarded_insertion"])
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # a run under way keeps its job and run folder: both are read again by the next /assemble

@@ -90,7 +90,7 @@ class CellPort(Protocol):
     def fasten(self, body: Body, to: Body) -> dict[str, Any] | None:
         """Join `body` to `to`. A port with `judges_insertion = True` lets the world judge: it returns {judge,
         matches, position_error (m), angle_error (rad), slot?, pose? (T_world of the body's frame at the design
-        pose), base_pose? (T_world of `to`'s frame at that moment)} or raises StepFailure("off_target", ..., details) with nothing fastened."""
+        pose), base_part?, base_part_pose? (T_world_mesh of that part of `to` at that moment)} or raises StepFailure("off_target", ..., details) with nothing fastened."""
 
     def release(self, arm: str) -> None: ...
 
@@ -465,8 +465,11 @@ class AssemblyRunner:
         # fastened at its design pose relative to the base where the world says the base then was (pressing may
         # have moved it), in the symmetric variant of the base's frame that the cell has been using
         T_base = T_world_base
-        if judged.get("base_pose") is not None:
-            T_base = min((judged["base_pose"] @ S for S in self.base_variants(base)),
+        if judged.get("base_part_pose") is not None:
+            # the base's frame is its part q's mesh frame in the symmetric variant perception registered it in
+            q = int(judged["base_part"])
+            part = Body(f"part{q}", [q], {q: np.eye(4)})
+            T_base = min((judged["base_part_pose"] @ S @ invert(base.offsets[q]) for S in self.base_variants(part)),
                          key=lambda T: sum(w * e for w, e in zip((1.0, 0.1), pose_error(T, T_world_base))))
         self._merge(c, base, invert(T_base) @ achieved)
 
