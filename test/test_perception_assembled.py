@@ -227,3 +227,31 @@ def test_fresh_layout_of_the_stool(cell, item_dir, tmp_path) -> None:
     _ident, result = _detect(cell, bodies, depth, K)
     _check(result, bodies, truth)
     assert not [u for u in result.unknown if u.resting], result.to_json()["unknown"]
+
+
+# The main job at layout seed 3, before step 2 (session 6, sim part poses at the capture): the lying leg p2 lies
+# 11 cm behind the seat, its image cut in three by the two standing legs (p1, p3, fastened to the seat)
+BEHIND_STANDING_LEGS = {
+    "p0": _pose([5e-06, 4e-06, 0.450988], [-0.707072, 0.707141, -1e-05, -7e-06]),
+    "p1": _pose([-7e-06, 3.9e-05, 0.450989], [1.0, -5.6e-05, 1.2e-05, 5.8e-05]),
+    "p2": _pose([0.183755, 0.185349, -0.109001], [-0.460499, -0.536602, 0.536634, 0.46046]),
+    "p3": _pose([0.255016, 0.255042, 0.45096], [-0.707075, 0.707139, -5.3e-05, -3.4e-05]),
+    "p4": _pose([0.518172, 0.197752, 0.146004], [-0.425261, 0.564936, -0.425328, -0.564887]),
+}
+
+
+@pytest.mark.xfail(strict=True, reason="known fault (session 6): with the D435 edge holes the leg behind the two "
+                   "standing legs is registered 44 mm off along its axis (5 mm with the sim's own noise); the main "
+                   "job's step 2 fails on it")
+def test_a_leg_cut_in_three_by_standing_legs_is_found_where_it_lies(cell, item_dir, tmp_path) -> None:
+    from m2s_ros.core.geometry import invert, pose_to_json
+
+    poses = BEHIND_STANDING_LEGS
+    depth, K = _render(cell, item_dir, poses, [("p1", "p0"), ("p3", "p0")], tmp_path, holes_seed=0)
+    T0 = poses["p0"]
+    sub = {"id": "sub", "meshes": [{"path": _mesh(item_dir, k), "pose": pose_to_json(invert(T0) @ poses[f"p{k}"])}
+                                   for k in (0, 1, 3)]}
+    bodies = [sub, _single(item_dir, 2), _single(item_dir, 4)]
+    truth = {"sub": (T0, sub), **{k: (poses[k], _single(item_dir, int(k[1:]))) for k in ("p2", "p4")}}
+    _ident, result = _detect(cell, bodies, depth, K)
+    _check(result, bodies, truth)
