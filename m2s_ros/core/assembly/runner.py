@@ -15,7 +15,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 import trimesh
@@ -49,6 +49,11 @@ class StepFailure(Exception):
 
 class Cancelled(Exception):
     pass
+
+
+def nearest_pose(candidates: Iterable[np.ndarray], T: np.ndarray) -> np.ndarray:
+    """The candidate pose nearest `T` (metres plus a tenth of radians): a symmetric variant chosen by where it is."""
+    return min(candidates, key=lambda C: sum(w * e for w, e in zip((1.0, 0.1), pose_error(C, T))))
 
 
 @dataclass
@@ -90,7 +95,8 @@ class CellPort(Protocol):
     def fasten(self, body: Body, to: Body) -> dict[str, Any] | None:
         """Join `body` to `to`. A port with `judges_insertion = True` lets the world judge: it returns {judge,
         matches, position_error (m), angle_error (rad), slot?, pose? (T_world of the body's frame at the design
-        pose), base_part?, base_part_pose? (T_world_mesh of that part of `to` at that moment)} or raises StepFailure("off_target", ..., details) with nothing fastened."""
+        pose), base_part?, base_part_pose? (T_world_mesh of that part of `to` at that moment)} or raises
+        StepFailure("off_target", ..., details) with nothing fastened."""
 
     def release(self, arm: str) -> None: ...
 
@@ -444,8 +450,7 @@ class AssemblyRunner:
         if achieved is None:
             achieved = target
         else:  # the symmetric variant of the body frame nearest to the target: the same shape in the same place
-            achieved = min((achieved @ S for S in self.symmetries(c)),
-                           key=lambda T: sum(w * e for w, e in zip((1.0, 0.1), pose_error(T, target))))
+            achieved = nearest_pose((achieved @ S for S in self.symmetries(c)), target)
         expect = getattr(self.port, "expect", None)
         if expect:
             expect(c.id, achieved)
@@ -463,14 +468,13 @@ class AssemblyRunner:
             # the twin was fastened; the world's verdict on c stands
             self.record.event("verify_twin", step=k, part=c.id, seen_as=twin, error_mm=round(dp * 1000, 1))
         # fastened at its design pose relative to the base where the world says the base then was (pressing may
-        # have moved it), in the symmetric variant of the base's frame that the cell has been using
+        # have moved it): its part q's mesh frame in the symmetric variant perception registered the base in
         T_base = T_world_base
         if judged.get("base_part_pose") is not None:
-            # the base's frame is its part q's mesh frame in the symmetric variant perception registered it in
             q = int(judged["base_part"])
             part = Body(f"part{q}", [q], {q: np.eye(4)})
-            T_base = min((judged["base_part_pose"] @ S @ invert(base.offsets[q]) for S in self.base_variants(part)),
-                         key=lambda T: sum(w * e for w, e in zip((1.0, 0.1), pose_error(T, T_world_base))))
+            T_base = nearest_pose((judged["base_part_pose"] @ S @ invert(base.offsets[q])
+                                   for S in self.base_variants(part)), T_world_base)
         self._merge(c, base, invert(T_base) @ achieved)
 
     def _twin_at(self, c: Body, base: Body, T_world_base: np.ndarray, T_seen: np.ndarray) -> str | None:

@@ -126,8 +126,8 @@ class ArmController:
 
     def submit(self, traj: Trajectory, guarded: bool = False) -> _Job:
         """Validate against the present state and start; raises TrajectoryRejected (nothing moves). `guarded`: a
-        move into contact (an insertion): once the arm trails its reference by `contact_error`, something resists,
-        and the arm holds where it is instead of pushing on (the result says `contact`)."""
+        move into contact (an insertion): where something resists it (`_stalled`), the arm holds where it is instead
+        of pushing on (the result says `contact`)."""
         reading = self.backend.read_state()
         if reading is None:
             raise TrajectoryRejected("no_state", "no joint state from the arm: cannot check continuity")
@@ -263,11 +263,10 @@ class ArmController:
         q_set, dq_set, reached = self.tracker.update(q_ref, dq_ref)
         self.backend.send_joint_setpoint(q_set, dq_set)
         # tracking error: the measured position against the reference at the time it was measured
-        q_then, _ = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
-        lag = float(np.max(np.abs(reading.positions - q_then)))
-        job.max_err = max(job.max_err, lag)
+        q_then, dq_then = sample(job.traj, max(0.0, reading.stamp - job.t0), job.start_q)
+        job.max_err = max(job.max_err, float(np.max(np.abs(reading.positions - q_then))))
         if job.guarded:
-            hit, what = self._stalled(job, reading.stamp - job.t0, reading)
+            hit, what = self._stalled(job, q_then, dq_then, reading)
             if hit:  # resisted: hold where it is (position control would otherwise press on at full force)
                 self.tracker.reset(reading.positions)
                 self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
@@ -282,12 +281,12 @@ class ArmController:
             if now - job.settle_since > self.settle_timeout:
                 self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
 
-    def _stalled(self, job: _Job, t_meas: float, reading: JointReading) -> tuple[bool, str]:
+    def _stalled(self, job: _Job, q_ref: np.ndarray, dq_ref: np.ndarray, reading: JointReading) -> tuple[bool, str]:
         """Contact, for STALL_CYCLES: the arm is `contact_error` (plus what it started off by) behind its reference,
         and a joint's torque has changed by `contact_torque` since the move started from rest (slow, so its own
         dynamics change little); without torques, and hardly moving along its reference. Neither sign alone is
-        contact: a loaded simulator trails every reference, a frozen one stalls, and torque readings spike."""
-        q_ref, dq_ref = sample(job.traj, max(0.0, t_meas), job.start_q)
+        contact: a loaded simulator trails every reference, a frozen one stalls, and torque readings spike. `q_ref`,
+        `dq_ref`: the reference when `reading` was measured."""
         if np.max(np.abs(job.traj.goal - q_ref)) > GUARD_FRACTION * job.travel:
             job.stalled = 0  # the part meets its mate only near the goal (its grasp a few mm off)
             return False, ""

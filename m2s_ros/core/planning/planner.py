@@ -158,7 +158,7 @@ class MotionPlanner:
         self.cart_step = float(params.get("cartesian_step", 0.005))
         self.max_joint_jump = float(params.get("max_joint_jump", 0.2))
         self.preplace = float(params.get("preplace_distance", 0.08))
-        # tool speed cap on insertions (m/s): the guarded insertion stops on contact within a control cycle or two
+        # tool speed cap on insertions (m/s, 0: none): slow enough for a guarded insertion to stop on contact
         self.insert_speed = float(params.get("insert_speed", 0.0))
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
         self.ik_seeds = int(params.get("ik_seeds", 8))
