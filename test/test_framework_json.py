@@ -112,3 +112,55 @@ def test_schema_helpers():
         parse_json(json.dumps({"schema": "joint_trajectory"}), "progress")
     with pytest.raises(ValueError):
         dumps({"x": float("nan")})
+
+
+class _FlakyService:
+    """A service whose middleware times out on the first `fails` responses, as rmw_fastrtps does for a client
+    whose reply reader it has not matched yet (rclpy turns that into a RuntimeWarning and drops the response)."""
+
+    srv_name = "/flaky"
+
+    def __init__(self, fails: int):
+        self.fails = fails
+        self.sent: list = []
+
+    def send_response(self, response, header) -> None:
+        import warnings
+
+        if self.fails > 0:
+            self.fails -= 1
+            warnings.warn("failed to send response (timeout): client will not receive response", RuntimeWarning)
+            return
+        self.sent.append((response, header))
+
+
+class _Log:
+    def __init__(self):
+        self.errors: list[str] = []
+
+    def error(self, msg: str) -> None:
+        self.errors.append(msg)
+
+
+def test_a_response_the_middleware_timed_out_on_is_sent_again() -> None:
+    from m2s_ros.ros.framework import resend_on_timeout
+
+    srv, log = _FlakyService(fails=3), _Log()
+    resend_on_timeout(srv, log).send_response("answer", "hdr")
+    assert srv.sent == [("answer", "hdr")] and srv.fails == 0 and not log.errors
+
+
+def test_a_client_that_never_matches_is_logged_not_waited_on_forever() -> None:
+    from m2s_ros.ros.framework import resend_on_timeout
+
+    srv, log = _FlakyService(fails=10**6), _Log()
+    t0 = time.monotonic()
+    resend_on_timeout(srv, log, within_s=0.2).send_response("answer", "hdr")
+    assert srv.sent == [] and time.monotonic() - t0 < 2.0
+    assert len(log.errors) == 1 and "/flaky" in log.errors[0]
+
+
+def test_every_service_of_a_node_resends_on_timeout(echo) -> None:
+    node, _ = echo
+    wrapped = {s.srv_name for s in node.services if s.send_response.__qualname__.startswith("resend_on_timeout")}
+    assert {"/echo_test/move", "/echo_test/health", "echo_test/set_parameters"} <= wrapped

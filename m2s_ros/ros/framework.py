@@ -10,6 +10,7 @@ import json
 import threading
 import time
 import traceback
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -220,6 +221,34 @@ def _nested_set(d: dict[str, Any], dotted: str, value: Any) -> None:
     d[keys[-1]] = value
 
 
+# rmw_fastrtps drops a response whose client's reply reader it has not matched within 100 ms (rclpy only warns);
+# on a loaded machine a new client's first answer is lost that way, so the answer is sent again until it goes out.
+RESPONSE_RESEND_S = 5.0
+_SEND_TIMEOUT = "failed to send response (timeout)"
+_warnings_lock = threading.Lock()  # catch_warnings swaps process-wide state
+
+
+def resend_on_timeout(service: Any, logger: Any, within_s: float = RESPONSE_RESEND_S) -> Any:
+    """Wrap `service.send_response` so that a response the middleware timed out on is sent again for `within_s`."""
+    send = service.send_response
+
+    def send_response(response: Any, header: Any) -> None:
+        deadline = time.monotonic() + within_s
+        while True:
+            with _warnings_lock, warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                send(response, header)
+            if not any(_SEND_TIMEOUT in str(w.message) for w in caught):
+                return
+            if time.monotonic() > deadline:
+                logger.error(f"{service.srv_name}: the client never matched; its response is lost")
+                return
+            time.sleep(0.05)
+
+    service.send_response = send_response
+    return service
+
+
 class M2SNode(Node):
     """Base class of every m2s_ros node: config, JSON I/O helpers, /<node>/health."""
 
@@ -235,6 +264,10 @@ class M2SNode(Node):
         self._overlay_ros_parameters()
         self.cell = CellConfig.from_params(self.params)
         self.create_service(Trigger, f"/{self.get_name()}/health", self._on_health, callback_group=self.cb_group)
+
+    def create_service(self, srv_type: Any, srv_name: str, callback: Callable[..., Any], **kwargs: Any) -> Any:
+        """Node.create_service whose responses survive a client that is not fully discovered yet."""
+        return resend_on_timeout(super().create_service(srv_type, srv_name, callback, **kwargs), self.get_logger())
 
     # -- parameters -----------------------------------------------------------------------------------------
     def _overlay_ros_parameters(self) -> None:
