@@ -230,7 +230,8 @@ def test_fresh_layout_of_the_stool(cell, item_dir, tmp_path) -> None:
 
 
 # The main job at layout seed 3, before step 2 (session 6, sim part poses at the capture): the lying leg p2 lies
-# 11 cm behind the seat, its image cut in three by the two standing legs (p1, p3, fastened to the seat)
+# 11 cm behind the seat, its image cut in three by the two standing legs (p1, p3, fastened to the seat); with the
+# D435 edge holes it was registered 44 mm along its axis from where it lay until the pose was slid against every piece
 BEHIND_STANDING_LEGS = {
     "p0": _pose([5e-06, 4e-06, 0.450988], [-0.707072, 0.707141, -1e-05, -7e-06]),
     "p1": _pose([-7e-06, 3.9e-05, 0.450989], [1.0, -5.6e-05, 1.2e-05, 5.8e-05]),
@@ -240,9 +241,6 @@ BEHIND_STANDING_LEGS = {
 }
 
 
-@pytest.mark.xfail(strict=True, reason="known fault (session 6): with the D435 edge holes the leg behind the two "
-                   "standing legs is registered 44 mm off along its axis (5 mm with the sim's own noise); the main "
-                   "job's step 2 fails on it")
 def test_a_leg_cut_in_three_by_standing_legs_is_found_where_it_lies(cell, item_dir, tmp_path) -> None:
     from m2s_ros.core.geometry import invert, pose_to_json
 

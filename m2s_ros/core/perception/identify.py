@@ -65,6 +65,11 @@ class IdentifyParams:
     class_shortlist: float = 0.6  # ... unless their coarse score is this close to the best
     class_tie: float = 0.9  # classes this close to the best coarse score are always refined (a 0.402 m leg, a
     # 0.408 m and a 0.363 m stick look alike coarsely: the joint assignment needs each one's fine score)
+    # a long part cut by nearer ones (a lying leg behind standing legs) is registered on one piece, free to slide
+    # along its axis where its ends are hidden: slid by up to this share of its length against every piece ...
+    slide_fraction: float = 0.3
+    slide_step_m: float = 0.01
+    slide_min_aspect: float = 2.5  # ... when its longest side is this many times its next
     seed: int = 0
 
 
@@ -399,6 +404,7 @@ class Identifier:
                 break
             _, ci, k, h = best
             cm_k = self.classes[k]
+            h = self._slide(cm_k, ci, h, candidates, active, floating, obs)
             # the part's points in every cluster: a part cut in two by a nearer one (a lying leg behind a standing
             # one) is two clusters, and its far piece must not stay behind as an unknown object
             lo, hi = _world_bounds(cm_k, h.T_world_canon, p.remove_m)
@@ -448,6 +454,66 @@ class Identifier:
                 if np.max(part.extent()) >= p.min_unknown_extent_m:
                     unknown.append(UnknownObject(c.index, part.points, part.pix))
         return dets, unknown
+
+    def _slide(self, cm: ClassModel, ci: int, h: Hypothesis, candidates: list[Candidate],
+               active: dict[int, np.ndarray], floating: set[int], obs: Observation) -> Hypothesis:
+        """The accepted pose of a long part slid along its long axis to where it explains the most of every
+        resting cluster's free points (its other pieces too), then refined; unchanged unless that scores better.
+
+        One piece of a part cut in three leaves the part's position along its axis to the free-space test alone,
+        and that is silent where a nearer part hides the ends: the main job's leg behind two standing legs was
+        registered 44 mm along its axis from where it lay, its far piece left over as an unknown object."""
+        p = self.params
+        ext = np.ptp(cm.rep.canon_points, axis=0)
+        axes = np.argsort(ext)[::-1]
+        if ext[axes[0]] < p.slide_min_aspect * ext[axes[1]]:
+            return h
+        reach = p.slide_fraction * ext[axes[0]]
+        lo_c, hi_c = cm.rep.canon_points.min(0), cm.rep.canon_points.max(0)
+        a = axes[0]
+        side = np.delete(np.arange(3), a)
+        to_canon = invert(h.T_world_canon)
+        own = next(c for c in candidates if c.index == ci).points[active[ci]]
+        beyond = 0  # free points in the corridor past either end: a slide can only matter with some there
+        others = []
+        for c in candidates:
+            if c.index == ci or c.index in floating or not active[c.index].any():
+                continue
+            q = transform_points(to_canon, c.points[active[c.index]])
+            inside = np.all((q[:, side] > lo_c[side] - p.remove_m) & (q[:, side] < hi_c[side] + p.remove_m), axis=1)
+            inside &= (q[:, a] > lo_c[a] - reach) & (q[:, a] < hi_c[a] + reach)
+            beyond += int(np.sum(inside & ((q[:, a] < lo_c[a] - p.remove_m) | (q[:, a] > hi_c[a] + p.remove_m))))
+            others.append(c.points[active[c.index]][inside])
+        if beyond < p.min_inliers // 2:
+            return h
+        pts = np.concatenate([own] + others)
+        base = self._score(cm, pts, h.T_world_canon, obs, cm.proj_points, p.image_scale)
+        # the sweep on the coarse cloud (as the coarse poses are scored), the winner refined and scored in full
+        coarse = np.asarray(_o3d_cloud(pts).voxel_down_sample(p.voxel_coarse_m).points)
+
+        def coarse_score(T: np.ndarray) -> Hypothesis:
+            return self._score(cm, coarse, T, obs, cm.proj_points_coarse, 4 * p.image_scale,
+                               point_area=p.voxel_coarse_m ** 2, inlier_m=p.voxel_coarse_m)
+
+        axis = h.T_world_canon[:3, a]
+        best_T, best_s = h.T_world_canon, coarse_score(h.T_world_canon).score
+        for off in np.arange(-reach, reach + 1e-9, p.slide_step_m):
+            T = h.T_world_canon.copy()
+            T[:3, 3] += off * axis
+            sc = coarse_score(T).score
+            if sc > best_s:
+                best_T, best_s = T, sc
+        if best_T is h.T_world_canon:
+            return h
+        best = self._score(cm, pts, best_T, obs, cm.proj_points, p.image_scale)
+        fine = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
+        T = _icp(fine, cm.fine, best.T_world_canon, [3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [15, 15])
+        out = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
+        if out.score <= best.score:
+            out = best
+        if out.score <= base.score + p.min_inliers or out.violation_frac > p.max_violation:
+            return h
+        return out
 
     def _split(self, c: Candidate, mask: np.ndarray, shape: tuple[int, int], first_index: int) -> list[Candidate]:
         """The active points of a cluster as new candidates when they form several pieces (else [])."""
