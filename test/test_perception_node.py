@@ -138,3 +138,21 @@ def test_bad_requests_get_clean_errors(cell) -> None:
     assert len(ghost["unknown"]) == 2  # the stick and the block are now things nobody asked for
     ok, _ = cell.call_trigger("/scene_perception/health", timeout=10.0)
     assert ok
+
+
+def test_locate_finds_a_body_near_its_prior_and_refuses_an_unknown_one(cell, scene) -> None:
+    from m2s_ros.core.geometry import pose_from_json, pose_to_json
+    from m2s_ros.core.schemas import validate
+    from m2s_ros.ros.framework import JsonServiceError
+
+    cell.call_json("/perception/detect", {"bodies": scene["specs"], "publish": False}, timeout=60.0)
+    truth = scene["layout"]["block"]
+    prior = truth.copy()
+    prior[:3, 3] += [0.004, -0.003, 0.0]
+    reply = cell.call_json("/perception/locate", {"body": "block", "prior": pose_to_json(prior)}, timeout=60.0)
+    validate(reply, "locate_result")
+    assert reply["found"] and 3.0 < reply["shift_mm"] < 7.0
+    assert np.linalg.norm(pose_from_json(reply["pose"])[:3, 3] - truth[:3, 3]) < 0.002
+    with pytest.raises(JsonServiceError) as e:
+        cell.call_json("/perception/locate", {"body": "no_such_body", "prior": pose_to_json(truth)}, timeout=30.0)
+    assert e.value.code == "unknown_body"

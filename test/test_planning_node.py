@@ -48,6 +48,25 @@ def test_motion_planner_node():
             "object_in_tool": pick["object_in_tool"], "q_start": q_lift}, timeout=60.0)
         validate(place, "plan_result")
         assert [s["name"] for s in place["segments"]] == ["carry", "insert", "open_gripper", "retreat"]
+        # the part seen 5 mm off in the hand: the place is planned so that the part as seen lands on the target
+        from m2s_ros.core.cell_config import CellConfig
+        from m2s_ros.core.geometry import pose_from_json
+        from m2s_ros.core.planning.kinematics import ArmKinematics
+
+        kin = ArmKinematics.for_cell(CellConfig.load(), "left_arm")
+        held = pose_from_json(pick["held_pose"])
+        assert np.allclose(held, kin.fk(np.array(q_lift)) @ pose_from_json(pick["object_in_tool"]["T_tool_mesh"]),
+                           atol=1e-6)
+        seen = held.copy()
+        seen[:3, 3] += [0.005, 0.0, 0.0]
+        replaced = cell.call_json("/motion_planner/plan_place", {
+            "arm": "left_arm", "target_pose": at([-0.05, 0.28, 0.015], 1.4), "object_in_tool": pick["object_in_tool"],
+            "seen_pose": pose_to_json(seen), "q_start": q_lift}, timeout=60.0)
+        target = pose_from_json(at([-0.05, 0.28, 0.015], 1.4))
+        in_hand = np.linalg.inv(kin.fk(np.array(q_lift))) @ seen
+        lands = [kin.fk(np.array(segment(pl, "insert")["points"][-1]["positions"])) @ in_hand for pl in (place, replaced)]
+        miss = [float(np.linalg.norm(L[:3, 3] - target[:3, 3])) for L in lands]
+        assert miss[1] < 0.001 and abs(miss[0] - 0.005) < 0.001, miss
         # the right arm plans around the left arm's registered motion; an unreachable goal is an error reply
         move = cell.call_json("/motion_planner/plan_move", {"arm": "right_arm",
                                                             "goal_joints": [0.3, -0.5, -0.7, 0.0, 1.2, 0.0]}, timeout=60.0)

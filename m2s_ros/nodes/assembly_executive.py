@@ -51,6 +51,9 @@ PARAMS = (
               "resistance, contact_torque / contact_error) instead of pressing on to the target; off by default: on "
               "the simulated cell it also stops on the loaded arm's own torque and lag changes (docs/RESULTS.md)",
               live=True),
+    ParamSpec("look_in_hand", True, "after each lift, look for the held part with the camera (/perception/locate) "
+              "and plan its place from where it sits in the hand: the grasp moves it and perception had it a few mm "
+              "off; not seen or not confirmed: the planned grasp is kept", live=True),
 )
 PERSISTED = ("job", "run_root")  # run-time settings a restarted node gets back (crash-only)
 
@@ -77,6 +80,7 @@ class RosCellPort:
         self.sim_ids: dict[str, str] = {}  # body -> the simulator's name for it (sim only)
         self.fastened: list[list[str]] = []  # simulator part pairs fastened so far
         self.clamped: dict[str, str] = {}  # base body -> its sim part clamped to the table
+        self.seen_in_hand: dict[str, np.ndarray] = {}  # body -> T_world_body seen after the lift (look_in_hand)
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
@@ -229,17 +233,42 @@ class RosCellPort:
         self.arm_of[body.id] = arm
         self._execute(arm, self._trajectory(plan, "lift"))
         self.node.object_in_tool[arm] = plan["object_in_tool"]
+        self.seen_in_hand.pop(body.id, None)
+        if self.node.look_in_hand and plan.get("held_pose"):
+            self._look_in_hand(arm, body, plan["held_pose"])
+
+    def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any]) -> None:
+        """Where the lifted part sits in the hand, as the camera sees it; the place is then planned from that."""
+        try:
+            rep = self._json("/perception/locate", {"body": body.id, "prior": held_pose}, timeout=30.0)
+        except JsonServiceError as e:
+            self.record.event("in_hand_not_seen", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
+            return
+        fields = {k: rep[k] for k in ("shift_mm", "angle_deg", "n_points", "fitness") if k in rep}
+        if not rep.get("found"):
+            self.record.event("in_hand_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
+            return
+        self.seen_in_hand[body.id] = pose_from_json(rep["pose"])
+        self.record.event("seen_in_hand", body=body.id, arm=arm, **fields)
 
     def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
         self.node.publish_targets({body.id: T_world_target})
         cached = self._plans.pop(body.id, None)
-        if cached and cached[0] == arm:
-            plan = cached[2]
-        else:
-            req = {"arm": arm, "target_pose": pose_to_json(T_world_target), "mating": self.mating.get(body.id, [])}
-            # the grasp of this arm's pick, or (none kept, e.g. after a restart) the planner's own memory of it
-            obj = self.node.object_in_tool.get(arm)
-            req.update({"object_in_tool": obj} if obj and obj["part"] == body.id else {"part": body.id})
+        planned = cached[2] if cached and cached[0] == arm else None
+        seen = self.seen_in_hand.pop(body.id, None)
+        plan = planned if seen is None else None
+        req = {"arm": arm, "target_pose": pose_to_json(T_world_target), "mating": self.mating.get(body.id, [])}
+        # the grasp of this arm's pick, or (none kept, e.g. after a restart) the planner's own memory of it
+        obj = self.node.object_in_tool.get(arm)
+        req.update({"object_in_tool": obj} if obj and obj["part"] == body.id else {"part": body.id})
+        if seen is not None:
+            try:
+                plan = self._json("/motion_planner/plan_place", {**req, "seen_pose": pose_to_json(seen)}, timeout=60.0)
+            except JsonServiceError as e:
+                # the grasp as seen may be a few mm from what was feasible (a straight insertion near a limit)
+                self.record.event("seen_grasp_unplannable", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
+                plan = planned
+        if plan is None:
             try:
                 plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
             except JsonServiceError as e:
@@ -508,6 +537,8 @@ class AssemblyExecutive(M2SNode):
             self.run_root = Path(str(values["run_root"]) or (REPO_ROOT / "runs" / "jobs"))
         if "guarded_insertion" in values:
             self.guarded_insertion = bool(values["guarded_insertion"])
+        if "look_in_hand" in values:
+            self.look_in_hand = bool(values["look_in_hand"])
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # a run under way keeps its job and run folder: both are read again by the next /assemble

@@ -280,27 +280,28 @@ class CellSimNode(M2SNode):
     def _request_frame(self) -> None:
         """Hand the scene to the render process (or render here when there is none) without blocking physics."""
         if self.renderer is None:
-            self._publish_camera(None)
+            self._publish_camera(None, self._stamp())
             return
         with self.lock:
             state = self.world.scene_state()
+            stamp = self._stamp()  # a frame is stamped with the instant it shows, not when its render ended
         self._frame_busy.set()
-        self._frame_queue.put(state)
+        self._frame_queue.put((state, stamp))
 
     def _camera_loop(self) -> None:
         while self._running:
-            state = self._frame_queue.get()
-            if state is None:
+            item = self._frame_queue.get()
+            if item is None:
                 break
             try:
-                self._publish_camera(state)
+                self._publish_camera(*item)
             except Exception as e:  # noqa: BLE001 - a failed frame is logged, the next one is tried
                 if self._running and self.context.ok():  # at shutdown the context goes first: not an error
                     self.get_logger().error(f"camera frame failed: {type(e).__name__}: {e}")
             finally:
                 self._frame_busy.clear()
 
-    def _publish_camera(self, state: dict[str, Any] | None) -> None:
+    def _publish_camera(self, state: dict[str, Any] | None, stamp: Any) -> None:
         t0 = time.monotonic()
         if state is None:
             with self.lock:
@@ -311,7 +312,6 @@ class CellSimNode(M2SNode):
                 with self.lock:  # the world's seeded stream: same seed, same noise
                     depth = self.world.add_depth_noise(depth)
         self.render_ms = 1e3 * (time.monotonic() - t0)
-        stamp = self._stamp()
         h, w = depth.shape
         for pub, arr, enc, bpp in ((self.pub_rgb, rgb, "rgb8", 3), (self.pub_depth, depth, "32FC1", 4),
                                    (self.pub_seg, seg, "32SC1", 4)):

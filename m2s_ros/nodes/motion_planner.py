@@ -22,7 +22,7 @@ from geometry_msgs.msg import Point
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from m2s_ros.core.geometry import pose_to_json, transform_points
+from m2s_ros.core.geometry import invert, pose_to_json, transform_points
 from m2s_ros.core.paths import PathGuard
 from m2s_ros.core.planning.collision import mesh_pieces
 from m2s_ros.core.planning.planner import Holding, MotionPlanner, PlanningScene, ScenePart
@@ -207,6 +207,7 @@ class MotionPlannerNode(M2SNode):
             "segments": [_grip(False), self._seg("approach", plan.approach, names), self._seg("grasp", plan.grasp, names),
                          _grip(True), self._seg("lift", plan.lift, names)],
             "object_in_tool": {"part": part, "T_tool_mesh": pose_to_json(plan.T_tool_mesh), "width": plan.width},
+            "held_pose": pose_to_json(self.planner.kin[arm].fk(plan.q_end) @ plan.T_tool_mesh),
             "grasp": {"pose": pose_to_json(plan.grasp_pose), "gripper_drive": plan.gripper_closed, "kind": plan.kind},
             "stats": _clean(plan.stats),
         }
@@ -228,6 +229,10 @@ class MotionPlannerNode(M2SNode):
                 held = self.grasped[(arm, part)]
             if held is None or held.part not in self.parts:
                 raise JsonServiceError("not_holding", f"{arm} holds no known part{f' {part}' if part else ''}")
+            if req.get("seen_pose"):
+                # the grasp as the camera saw it: the part's seen pose in the tool frame at the arm's joints now
+                seen = check_pose(req["seen_pose"], "seen_pose", self.workspace)
+                held = Holding(held.part, invert(self.planner.kin[arm].fk(self._q_start(arm, req))) @ seen, held.width)
             plan = self.planner.plan_place(arm, held, check_pose(req["target_pose"], "target_pose", self.workspace),
                                            self._scene(arm, req.get("other_arm", "motion")), self._q_start(arm, req),
                                            mating=req.get("mating", []), insertion_dir=self._direction(req))

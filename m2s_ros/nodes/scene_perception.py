@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 
@@ -41,8 +42,9 @@ MAX_BODIES = 256
 QOS_CAMERA = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 PARAMS = (
-    ParamSpec("frame_timeout_s", 3.0, "s a capture waits for a depth image received after the request; applies "
-              "from the next capture", range=(0.1, 120.0), live=True),
+    ParamSpec("frame_timeout_s", 10.0, "s a capture waits for a depth image taken after the request (one camera "
+              "period and a render on the loaded 2-core machine can take seconds); applies from the next capture",
+              range=(0.1, 120.0), live=True),
     ParamSpec("oracle", False, "ORACLE mode, for evaluation only: candidates from the simulator's "
               "/sim/camera/segmentation instead of segmentation (replies say so)"),
     ParamSpec("camera_qos", "reliable", "camera subscription QoS: best_effort (a driver that only offers best "
@@ -57,6 +59,7 @@ class _Frame:
         self.seg: np.ndarray | None = None
         self.K: np.ndarray | None = None
         self.depth_time = 0.0  # monotonic receive time
+        self.depth_stamp = 0.0  # header stamp (s): when the image was taken
 
 
 class ScenePerceptionNode(M2SNode):
@@ -88,6 +91,7 @@ class ScenePerceptionNode(M2SNode):
         self.pub_poses = self.create_publisher(PoseArray, "/scene/part_poses", QOS_LATCHED)
         self.pub_image = self.create_publisher(Image, "/scene/labeled_image", QOS_LATCHED)
         self.json_service("/perception/detect", "detect_request", self.on_detect, response_schema="scene_parts")
+        self.json_service("/perception/locate", "locate_request", self.on_locate, response_schema="locate_result")
         self.create_service(Trigger, "/perception/capture", self.on_capture, callback_group=self.cb_group)
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
@@ -126,6 +130,7 @@ class ScenePerceptionNode(M2SNode):
         with self._new_frame:
             self.frame.depth = depth
             self.frame.depth_time = time.monotonic()
+            self.frame.depth_stamp = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
             self._new_frame.notify_all()
 
     def _on_seg(self, msg: Image) -> None:
@@ -141,10 +146,14 @@ class ScenePerceptionNode(M2SNode):
                 self.frame.K = K
 
     def _fresh_frame(self, after: float) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray | None]:
-        """(depth, rgb, K, segmentation) from a depth image received after `after` (monotonic)."""
+        """(depth, rgb, K, segmentation) from a depth image received after `after` (monotonic) and taken after now
+        by its stamp: a frame rendered (or exposed) before a motion ended can arrive after it, showing a lifted
+        part where it was on the way up. A camera that leaves stamps at zero is judged by receive time alone."""
         deadline = after + self.frame_timeout
+        taken_after = self.get_clock().now().nanoseconds * 1e-9
         with self._new_frame:
-            while self.frame.depth is None or self.frame.depth_time < after:
+            while self.frame.depth is None or self.frame.depth_time < after or (
+                    0.0 < self.frame.depth_stamp < taken_after):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     what = "no depth image yet" if self.frame.depth is None else "no new depth image"
@@ -177,6 +186,20 @@ class ScenePerceptionNode(M2SNode):
             self.prior = {}  # last poses keep equivalent instances stable only within one job's bodies
         self.bodies = req["bodies"]
         return self._capture(time.monotonic(), publish=bool(req.get("publish", True)))
+
+    def on_locate(self, req: dict[str, Any]) -> dict[str, Any]:
+        if self.bodies is None or req["body"] not in {b["id"] for b in self.bodies}:
+            raise JsonServiceError("unknown_body", f"{req['body'][:64]!r} is not a body of the last /perception/detect")
+        prior = check_pose(req["prior"], "prior", max_offset=5.0)
+        with self._detect_lock:
+            t0 = time.perf_counter()
+            self.identifier.set_bodies(self.bodies)
+            depth, _rgb, K, _seg = self._fresh_frame(time.monotonic())
+            found = self.identifier.locate(depth, K, self.T_world_optical, req["body"], prior,
+                                           float(req.get("max_shift_m", 0.03)))
+        self.get_logger().info(f"locate {req['body']}: {found.to_json()}")
+        return {"schema": "locate_result", "body": req["body"], **found.to_json(),
+                "seconds": round(time.perf_counter() - t0, 3)}
 
     def on_capture(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         if self.bodies is None:

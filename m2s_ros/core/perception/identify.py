@@ -210,6 +210,28 @@ class SceneResult:
         return out
 
 
+@dataclass
+class Located:
+    """One known body looked for near where it should be (a part in the gripper): its pose, or why not."""
+
+    T_world_body: np.ndarray | None
+    shift_m: float = 0.0  # from the prior, at the body's centroid
+    angle_rad: float = 0.0
+    n_inliers: int = 0
+    fitness: float = 0.0
+    reason: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"found": self.T_world_body is not None, "shift_mm": round(1e3 * self.shift_m, 2),
+                               "angle_deg": round(float(np.degrees(self.angle_rad)), 3), "n_points": self.n_inliers,
+                               "fitness": round(self.fitness, 4)}
+        if self.T_world_body is not None:
+            out["pose"] = pose_to_json(self.T_world_body)
+        if self.reason:
+            out["reason"] = self.reason
+        return out
+
+
 # ---------------------------------------------------------------------------------------------------------------
 def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> Any:
     import open3d as o3d
@@ -311,6 +333,47 @@ class Identifier:
         self._label(dets, unknown, fg.shape)
         return SceneResult(dets, unknown, missing, mode, time.perf_counter() - t0, len(candidates),
                            fg.shape, notes)
+
+    def locate(self, depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray, body_id: str,
+               T_prior: np.ndarray, max_shift_m: float = 0.03) -> Located:
+        """Body `body_id` (one of `set_bodies`) near `T_prior` (T_world_body): robust ICP from the prior against
+        the depth points around it, kept when the image confirms it (enough points explained, little seen through).
+
+        For a part in the gripper: the grasp moved it, or perception had it a few mm off, and the place that
+        follows needs where it really sits in the hand. The gripper's fingers beside it are the ICP's outliers."""
+        p = self.params
+        body = next((b for b in self.bodies if b.id == body_id), None)
+        if body is None:
+            raise KeyError(body_id)
+        cm = self.classes[body.shape_class]
+        G = np.eye(4)
+        G[:3, :3] = body.G_rep
+        T0 = T_prior @ body.T_body_canon @ G  # T_world_repcanon (the inverse of _body_pose)
+        _c, fg, d = segment_scene(depth, K, T_world_optical, self.segment_params)
+        obs = Observation(d, K, T_world_optical)
+        lo, hi = _world_bounds(cm, T0, max_shift_m)
+        pts = fg.points[np.all((fg.points >= lo) & (fg.points <= hi), axis=1)]
+        if len(pts):
+            pts = pts[_surface_distance(cm, transform_points(invert(T0), pts)) < max_shift_m]
+        if len(pts) < p.min_inliers:
+            return Located(None, n_inliers=len(pts), reason=f"{len(pts)} points near the expected pose")
+        cloud = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
+        T = _icp(cloud, cm.fine, T0, [0.5 * max_shift_m, 3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [20, 15, 15])
+        T = _fit_ends(cm, pts, T, p.inlier_m)
+        h = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
+        T_body = _body_pose(T, body)
+        c0, c1 = transform_points(T_prior, body.centroid[None])[0], transform_points(T_body, body.centroid[None])[0]
+        shift = float(np.linalg.norm(c1 - c0))
+        dR = T_prior[:3, :3].T @ T_body[:3, :3]
+        angle = float(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        out = Located(T_body, shift, angle, h.n_inliers, float(h.fitness))
+        if not np.isfinite(h.score) or h.n_inliers < p.min_inliers:
+            out.T_world_body, out.reason = None, f"{h.n_inliers} points explained (fewer than {p.min_inliers})"
+        elif h.violation_frac > p.max_violation:
+            out.T_world_body, out.reason = None, f"{100 * h.violation_frac:.0f} % of it seen through"
+        elif shift > max_shift_m:
+            out.T_world_body, out.reason = None, f"{1e3 * shift:.1f} mm from the expected pose"
+        return out
 
     def _snap_to_slots(self, dets: list[Detection], fg: SceneCloud) -> None:
         """A board registered standing in a rack slot takes the pose the slot holds it in (fixtures.py)."""
@@ -488,32 +551,39 @@ class Identifier:
             return h
         pts = np.concatenate([own] + others)
         base = self._score(cm, pts, h.T_world_canon, obs, cm.proj_points, p.image_scale)
-        # the sweep on the coarse cloud (as the coarse poses are scored), the winner refined and scored in full
-        coarse = np.asarray(_o3d_cloud(pts).voxel_down_sample(p.voxel_coarse_m).points)
-
-        def coarse_score(T: np.ndarray) -> Hypothesis:
-            return self._score(cm, coarse, T, obs, cm.proj_points_coarse, 4 * p.image_scale,
-                               point_area=p.voxel_coarse_m ** 2, inlier_m=p.voxel_coarse_m)
-
-        axis = h.T_world_canon[:3, a]
-        best_T, best_s = h.T_world_canon, coarse_score(h.T_world_canon).score
-        for off in np.arange(-reach, reach + 1e-9, p.slide_step_m):
-            T = h.T_world_canon.copy()
-            T[:3, 3] += off * axis
-            sc = coarse_score(T).score
-            if sc > best_s:
-                best_T, best_s = T, sc
-        if best_T is h.T_world_canon:
-            return h
-        best = self._score(cm, pts, best_T, obs, cm.proj_points, p.image_scale)
-        fine = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
-        T = _icp(fine, cm.fine, best.T_world_canon, [3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [15, 15])
-        out = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
-        if out.score <= best.score:
-            out = best
-        if out.score <= base.score + p.min_inliers or out.violation_frac > p.max_violation:
+        out = self._along_axis(cm, pts, h.T_world_canon, obs, reach)
+        if out is None or out.score <= base.score + p.min_inliers or out.violation_frac > p.max_violation:
             return h
         return out
+
+    def _along_axis(self, cm: ClassModel, pts: np.ndarray, T0: np.ndarray, obs: Observation, reach: float
+                    ) -> Hypothesis | None:
+        """The pose slid along the model's longest axis (within +-reach) to its best coarse score, refined and
+        scored in full; None when no slide beats T0. Point-to-plane ICP hardly feels a stick's axis (only its small
+        end faces do); the render-and-compare score does (an end past the real one is seen through)."""
+        p = self.params
+        a = int(np.argmax(np.ptp(cm.rep.canon_points, axis=0)))
+        coarse = np.asarray(_o3d_cloud(pts).voxel_down_sample(p.voxel_coarse_m).points)
+
+        def coarse_score(T: np.ndarray) -> float:
+            return self._score(cm, coarse, T, obs, cm.proj_points_coarse, 4 * p.image_scale,
+                               point_area=p.voxel_coarse_m ** 2, inlier_m=p.voxel_coarse_m).score
+
+        axis = T0[:3, a]
+        best_T, best_s = T0, coarse_score(T0)
+        for off in np.arange(-reach, reach + 1e-9, p.slide_step_m):
+            T = T0.copy()
+            T[:3, 3] += off * axis
+            sc = coarse_score(T)
+            if sc > best_s:
+                best_T, best_s = T, sc
+        if best_T is T0:
+            return None
+        best = self._score(cm, pts, best_T, obs, cm.proj_points, p.image_scale)
+        fine = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
+        T = _icp(fine, cm.fine, best_T, [3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [15, 15])
+        out = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
+        return out if out.score > best.score else best
 
     def _split(self, c: Candidate, mask: np.ndarray, shape: tuple[int, int], first_index: int) -> list[Candidate]:
         """The active points of a cluster as new candidates when they form several pieces (else [])."""
@@ -830,6 +900,32 @@ def _top_patches(points: np.ndarray, voxel: float, band_m: float = 0.006, min_po
             T[:3, 3] = [cx, cy, zc]
             out.append((T, float(max(w, h)), float(min(w, h))))
     return out
+
+
+def _fit_ends(cm: ClassModel, pts: np.ndarray, T_world_canon: np.ndarray, tol: float) -> np.ndarray:
+    """A stick's pose moved along its axis so that one of its ends meets the end of the seen points there.
+
+    Point-to-plane ICP hardly feels a stick's axis (only its small end faces do). The points on its long faces end
+    where the stick ends, or short of it: a depth camera loses 1-5 mm at edges, and a nearer thing may hide an end.
+    Neither ever lengthens what is seen, so the end seen farther out decides (about 2 mm short on the cell's D435
+    model, against 3.4 mm for the mean of both ends)."""
+    ext = np.ptp(cm.rep.canon_points, axis=0)
+    a = int(np.argmax(ext))
+    if ext[a] < 2.5 * np.sort(ext)[-2]:
+        return T_world_canon
+    lo, hi = cm.rep.canon_points.min(0), cm.rep.canon_points.max(0)
+    q = transform_points(invert(T_world_canon), pts)
+    side = np.delete(np.arange(3), a)
+    on = np.all((q[:, side] > lo[side] - tol) & (q[:, side] < hi[side] + tol), axis=1)
+    on &= _surface_distance(cm, q) < tol
+    s = q[on, a]
+    if len(s) < 50:
+        return T_world_canon
+    d_lo, d_hi = np.percentile(s, 0.2) - lo[a], np.percentile(s, 99.8) - hi[a]  # inward > 0 at lo, < 0 at hi
+    off = d_lo if d_lo < -d_hi else d_hi
+    T = T_world_canon.copy()
+    T[:3, 3] += off * T_world_canon[:3, a]
+    return T
 
 
 def _world_bounds(cm: ClassModel, T_world_canon: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
