@@ -253,3 +253,40 @@ def test_a_leg_cut_in_three_by_standing_legs_is_found_where_it_lies(cell, item_d
     truth = {"sub": (T0, sub), **{k: (poses[k], _single(item_dir, int(k[1:]))) for k in ("p2", "p4")}}
     _ident, result = _detect(cell, bodies, depth, K)
     _check(result, bodies, truth)
+
+
+# The main job after step 1 in session 7 (sim part poses, the executive's subassembly body and where it expected the
+# body): the two legs stand in adjacent corners of the seat. The subassembly's principal axes and top faces gave no
+# pose to start from, a standing leg was taken for a free leg, and with one D435 noise seed in two the subassembly
+# was "not found" (the main job's step 2 failed on it). Where the executive last saw it is one more hypothesis.
+ADJACENT_LEGS = {
+    "p0": _pose([-5e-06, -6e-06, 0.450987], [0.707132, -0.707081, 9e-06, -7e-06]),
+    "p1": _pose([-0.254992, -2.9e-05, 0.022959], [-5.9e-05, 1.7e-05, 1.0, -4.4e-05]),
+    "p2": _pose([0.183751, 0.185352, -0.109], [-0.460502, -0.5366, 0.536636, 0.460458]),
+    "p3": _pose([-0.255064, -6e-06, 0.450954], [1.0, 3.4e-05, 5.8e-05, 1.8e-05]),
+    "p4": _pose([0.518202, 0.19773, 0.146003], [-0.425262, 0.564934, -0.425325, -0.564889]),
+}
+ADJACENT_SUB_OFFSETS = {
+    0: _pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+    1: _pose([0.255, 0.255, 0.878], [0.707107, 0.707107, 0.0, 0.0]),
+    2: _pose([0.255, -0.0, 0.878], [-0.0, 1.0, -0.0, -0.0]),
+}
+ADJACENT_SUB_EXPECTED = _pose([0.000772, 0.000591, -0.426904], [6e-05, -0.000219, 1.0, 0.000153])
+
+
+@pytest.mark.parametrize("holes_seed", [1, 3])
+def test_a_subassembly_with_legs_in_adjacent_corners_is_found_where_it_was_left(cell, item_dir, tmp_path,
+                                                                                holes_seed) -> None:
+    from m2s_ros.core.geometry import pose_to_json
+
+    depth, K = _render(cell, item_dir, ADJACENT_LEGS, [("p3", "p0"), ("p1", "p0")], tmp_path, holes_seed=holes_seed)
+    sub = {"id": "p0", "meshes": [{"path": _mesh(item_dir, k), "pose": pose_to_json(T)}
+                                  for k, T in ADJACENT_SUB_OFFSETS.items()]}
+    bodies = [sub, _single(item_dir, 3), _single(item_dir, 4)]
+    ident = Identifier(segment_params=params_for_cell(cell))
+    ident.set_bodies(bodies)
+    result = ident.detect(depth, K, cell.camera.pose_world(), expected={"p0": ADJACENT_SUB_EXPECTED})
+    assert not result.missing, result.to_json()
+    assert not [u for u in result.unknown if u.resting], result.to_json()["unknown"]
+    found = {d.body.id: d.T_world_body for d in result.detections}
+    assert np.linalg.norm(found["p0"][:3, 3] - ADJACENT_SUB_EXPECTED[:3, 3]) < TOL_M

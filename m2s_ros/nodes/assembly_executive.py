@@ -143,7 +143,10 @@ class RosCellPort:
             out = {b.id: truth[b.id] for b in bodies if b.id in truth}
         else:
             try:
-                rep = self._json("/perception/detect", {"bodies": [self._body_json(b) for b in bodies]}, timeout=60.0)
+                # where each body was last seen or put: a hypothesis for perception besides the image's own
+                specs = [{**self._body_json(b), **({"expected": pose_to_json(self.expected[b.id])}
+                                                   if b.id in self.expected else {})} for b in bodies]
+                rep = self._json("/perception/detect", {"bodies": specs}, timeout=60.0)
             except JsonServiceError as e:
                 raise StepFailure("perception_failed", f"{e.code}: {e.message}") from e
             out = {p["id"]: pose_from_json(p["pose"]) for p in rep.get("parts", []) if p.get("pose")}

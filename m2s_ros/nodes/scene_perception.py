@@ -182,10 +182,13 @@ class ScenePerceptionNode(M2SNode):
 
     def on_detect(self, req: dict[str, Any]) -> dict[str, Any]:
         self._check_bodies(req["bodies"])
-        if req["bodies"] != self.bodies:
+        expected = {b["id"]: check_pose(b["expected"], f"{b['id'][:64]}.expected", max_offset=5.0)
+                    for b in req["bodies"] if b.get("expected") is not None}
+        bodies = [{k: v for k, v in b.items() if k != "expected"} for b in req["bodies"]]  # models stay cached
+        if bodies != self.bodies:
             self.prior = {}  # last poses keep equivalent instances stable only within one job's bodies
-        self.bodies = req["bodies"]
-        return self._capture(time.monotonic(), publish=bool(req.get("publish", True)))
+        self.bodies = bodies
+        return self._capture(time.monotonic(), publish=bool(req.get("publish", True)), expected=expected)
 
     def on_locate(self, req: dict[str, Any]) -> dict[str, Any]:
         if self.bodies is None or req["body"] not in {b["id"] for b in self.bodies}:
@@ -215,7 +218,8 @@ class ScenePerceptionNode(M2SNode):
             res.success, res.message = False, dumps({"ok": False, "error": {"code": "internal", "message": str(e)}})
         return res
 
-    def _capture(self, after: float, publish: bool) -> dict[str, Any]:
+    def _capture(self, after: float, publish: bool, expected: dict[str, np.ndarray] | None = None
+                 ) -> dict[str, Any]:
         with self._detect_lock:
             assert self.bodies is not None
             self.identifier.set_bodies(self.bodies)
@@ -223,7 +227,7 @@ class ScenePerceptionNode(M2SNode):
             if self.oracle and seg is None:
                 raise JsonServiceError("no_segmentation", "ORACLE mode but no /sim/camera/segmentation received")
             result = self.identifier.detect(depth, K, self.T_world_optical, prior=self.prior,
-                                            segmentation=seg if self.oracle else None)
+                                            segmentation=seg if self.oracle else None, expected=expected)
             self.prior.update({d.body.id: d.T_world_body for d in result.detections if d.body is not None})
             payload = {"schema": "scene_parts", "stamp": time.time(), **result.to_json()}
             if publish:

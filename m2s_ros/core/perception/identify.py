@@ -289,6 +289,7 @@ class Identifier:
         self.bodies: list[BodyModel] = []
         self.classes: list[ClassModel] = []
         self.load_failures: list[dict[str, str]] = []
+        self._expected: dict[str, np.ndarray] = {}
 
     # -- models ---------------------------------------------------------------------------------------------
     def set_bodies(self, specs: list[dict[str, Any]], base_dir: str | None = None) -> None:
@@ -304,9 +305,13 @@ class Identifier:
 
     # -- the whole pipeline ---------------------------------------------------------------------------------
     def detect(self, depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray,
-               prior: dict[str, np.ndarray] | None = None, segmentation: np.ndarray | None = None
-               ) -> SceneResult:
+               prior: dict[str, np.ndarray] | None = None, segmentation: np.ndarray | None = None,
+               expected: dict[str, np.ndarray] | None = None) -> SceneResult:
         """Identify and localise the bodies set with `set_bodies` in one depth image.
+
+        `expected` (T_world_body per body id) adds a pose hypothesis where the caller last saw or put a body: a
+        subassembly with two legs standing in adjacent corners gives its principal axes and top faces nothing to
+        start from, and one of its standing legs was taken for a free leg standing there.
 
         `segmentation` switches to the ORACLE mode (evaluation only): candidates come from the simulator's
         segmentation image instead of table removal and clustering; identification is unchanged.
@@ -320,6 +325,7 @@ class Identifier:
             candidates = [c for _sid, c in candidates_from_segmentation(fg, segmentation)]
             notes.append("ORACLE: candidates from the simulator's segmentation (evaluation only)")
         obs = Observation(d, K, T_world_optical)
+        self._expected = expected or {}
         dets, unknown = self._identify(candidates, fg.shape, obs)
         self._assign_instances(dets, prior or {})
         if self.segment_params.fixture_slots:
@@ -412,7 +418,8 @@ class Identifier:
                 live = [cm for cm in self.classes if remaining[cm.index] > 0]
                 for cm in live:
                     if (c.index, cm.index) not in coarse:
-                        coarse[(c.index, cm.index)] = self._coarse_register(cm, c.points[m], obs)
+                        hs = self._coarse_register(cm, c.points[m], obs) + self._expected_hyps(cm, c.points[m], obs)
+                        coarse[(c.index, cm.index)] = sorted(hs, key=lambda h: -h.score)
                 # global registration only where no class explains the cluster from its principal axes: touching
                 # parts, unusual resting poses (it is the slow part, and useless for the wrong classes); and, as a
                 # second pass, where a class seemed to explain it coarsely but no fine pose was accepted (a lying
@@ -653,6 +660,24 @@ class Identifier:
                 break
         scored.sort(key=lambda s: -s.score)
         return scored
+
+    def _expected_hyps(self, cm: ClassModel, pts: np.ndarray, obs: Observation) -> list[Hypothesis]:
+        """Coarse poses of class `cm` where an expected body of it should be, if these points reach there."""
+        out = []
+        for b in self.bodies:
+            T = self._expected.get(b.id)
+            if T is None or b.shape_class != cm.index:
+                continue
+            G = np.eye(4)
+            G[:3, :3] = b.G_rep
+            T0 = T @ b.T_body_canon @ G  # T_world_repcanon (the inverse of _body_pose)
+            lo, hi = _world_bounds(cm, T0, self.params.remove_m)
+            near = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+            if len(near) < self.params.min_inliers:
+                continue
+            coarse = _o3d_cloud(pts).voxel_down_sample(self.params.voxel_coarse_m)
+            out.append(self._coarse(cm, coarse, T0, obs))
+        return out
 
     def _scene_cloud(self, pts: np.ndarray, obs: Observation) -> Any:
         """Coarse scene cloud with normals towards the camera (for features and top faces)."""
