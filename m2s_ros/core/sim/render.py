@@ -54,6 +54,7 @@ class RenderProcess:
         child.close()
         self.timeout = timeout
         self._sent_version: int | None = None
+        self._pending = False  # a request timed out: its answer is still to come down the pipe
         self._lock = threading.Lock()  # one request in flight on the pipe
 
     def render(self, state: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -63,10 +64,18 @@ class RenderProcess:
     def _render(self, state: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if not self._proc.is_alive():
             raise RuntimeError("render process is not running")
+        if self._pending:
+            # read and drop the late answer first: sending while the child blocks writing a 3 MB frame that nobody
+            # reads would block both ends for good (a loaded start-up once stopped the camera that way)
+            if not self._conn.poll(self.timeout):
+                raise TimeoutError(f"render process still busy with an earlier frame after {self.timeout:.0f} s")
+            self._conn.recv()
+            self._pending = False
         if state.get("parts_version") == self._sent_version:
             state = {k: v for k, v in state.items() if k != "parts"}  # the mirror has these parts already
         self._conn.send(state)
         if not self._conn.poll(self.timeout):
+            self._pending, self._sent_version = True, None
             raise TimeoutError(f"render process did not answer within {self.timeout:.0f} s")
         reply = self._conn.recv()
         if reply[0] != "ok":
