@@ -101,6 +101,20 @@ class RosCellPort:
         if traj and len(traj["points"]) > 1:
             self._execute(arm, traj)
 
+    def _go(self, arm: str, goal: Any) -> None:
+        """plan_move to joint `goal` and execute it. A plan from a start the arm has already left (the planner's joint
+        state lagging on a loaded machine) is refused by the driver as discontinuous: planned again once."""
+        for attempt in (0, 1):
+            plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(goal)}, timeout=60.0)
+            try:
+                self._move(arm, plan)
+                return
+            except StepFailure as e:
+                if attempt or "trajectory_discontinuity" not in e.message:
+                    raise
+                self.record.event("move_replanned", arm=arm, reason=e.message)
+                time.sleep(1.0)
+
     def _execute(self, arm: str, trajectory: dict[str, Any], guarded: bool = False) -> dict[str, Any]:
         """Run a trajectory on `arm`; `guarded` (an insertion): the arm stops and holds where it meets resistance."""
         req: dict[str, Any] = {"trajectory": trajectory}
@@ -361,9 +375,7 @@ class RosCellPort:
         already, clear of the camera."""
         if self.job.perception != "oracle":
             return
-        plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(self.node.cell.arms[arm].home)},
-                          timeout=60.0)
-        self._move(arm, plan)
+        self._go(arm, self.node.cell.arms[arm].home)
 
     def recover_arms(self, arms: list[str]) -> None:
         """Start of a run (fresh or resumed after a crash): open the grippers and bring the arms home."""
@@ -372,8 +384,7 @@ class RosCellPort:
                 self._gripper(arm, False)
                 cfg = self.node.cell.arms[arm]
                 home = cfg.clear if self.job.perception != "oracle" and cfg.clear is not None else cfg.home
-                plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(home)}, timeout=60.0)
-                self._move(arm, plan)
+                self._go(arm, home)
             except (JsonServiceError, StepFailure) as e:
                 self.record.event("recover_arm_failed", arm=arm, reason=str(e))
 
@@ -386,12 +397,11 @@ class RosCellPort:
             if q_clear is None:
                 continue
             try:
-                plan = self._json("/motion_planner/plan_move", {"arm": arm, "goal_joints": list(q_clear)}, timeout=60.0)
+                self._go(arm, q_clear)
             except JsonServiceError as e:
                 if "already" in e.message or e.code == "trivial":
                     continue
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"{arm} cannot clear the view: {e.message}") from e
-            self._move(arm, plan)
 
     def snapshot(self, path: Path) -> None:
         if not self.hardware:

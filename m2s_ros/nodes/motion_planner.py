@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Point
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -73,11 +74,17 @@ class MotionPlannerNode(M2SNode):
         if "scene_parts" in known_schemas():
             self.json_subscription("/scene/parts", "scene_parts", self._on_scene_parts)
         self.markers = self.create_publisher(MarkerArray, "/motion_planner/path_markers", QOS_DEFAULT)
-        self.json_service("/motion_planner/set_scene", "plan_scene_request", self._srv_set_scene)
-        self.json_service("/motion_planner/plan_pick", "plan_pick_request", self._srv_pick, response_schema="plan_result")
+        # the planning services take turns on self.lock anyway; in one mutually exclusive group a queue of them holds
+        # no executor thread, so the joint states keep coming (four waiting plans once left an arm's start state
+        # seconds old, and its next trajectory was refused as discontinuous)
+        plans = MutuallyExclusiveCallbackGroup()
+        self.json_service("/motion_planner/set_scene", "plan_scene_request", self._srv_set_scene, callback_group=plans)
+        self.json_service("/motion_planner/plan_pick", "plan_pick_request", self._srv_pick, response_schema="plan_result",
+                          callback_group=plans)
         self.json_service("/motion_planner/plan_place", "plan_place_request", self._srv_place,
-                          response_schema="plan_result")
-        self.json_service("/motion_planner/plan_move", "plan_move_request", self._srv_move, response_schema="plan_result")
+                          response_schema="plan_result", callback_group=plans)
+        self.json_service("/motion_planner/plan_move", "plan_move_request", self._srv_move, response_schema="plan_result",
+                          callback_group=plans)
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # no lock: a plan under way may take seconds; each trajectory reads the value once, so the change applies

@@ -376,10 +376,13 @@ class M2SNode(Node):
         handler: Callable[[dict[str, Any]], dict[str, Any] | None],
         response_schema: str | None = None,
         limits: PayloadLimits = DEFAULT_LIMITS,
+        callback_group: Any = None,
     ) -> Any:
         """A JSON service: the request is checked against `limits` (size, depth, finite numbers) and its schema, the
         handler's dict is the reply (ok: true added). A handler refuses input by raising JsonServiceError or
-        InvalidInput (m2s_ros.core.validate / paths: its code is the reply's code)."""
+        InvalidInput (m2s_ros.core.validate / paths: its code is the reply's code). `callback_group` (default the
+        node's reentrant one): a mutually exclusive group queues calls that would only wait on a lock, so they do
+        not hold the executor's threads while subscriptions starve."""
 
         def on_call(request: Any, response: Any) -> Any:
             t0 = time.monotonic()
@@ -410,7 +413,7 @@ class M2SNode(Node):
             self.get_logger().debug(f"{name} answered in {1e3 * (time.monotonic() - t0):.1f} ms")
             return response
 
-        return self.create_service(JSON_SRV, name, on_call, callback_group=self.cb_group)
+        return self.create_service(JSON_SRV, name, on_call, callback_group=callback_group or self.cb_group)
 
     def json_client(self, name: str) -> JsonClient:
         return JsonClient(self, name, self.cb_group)
