@@ -282,6 +282,7 @@ class ReachCell(FakeCell):
     """Plans like the cell's port: the left arm reaches x < 0.1 m, the right arm x > -0.1 m (part centroids)."""
 
     REACH = {"left_arm": lambda x: x < 0.1, "right_arm": lambda x: x > -0.1}
+    reason = "no_path"
 
     def plan_transfer(self, arms, body, targets, mating=(), at=None):
         part = int(body.id[1:])
@@ -292,13 +293,14 @@ class ReachCell(FakeCell):
                 if self.REACH[arm](here[0]) and self.REACH[arm](there[0]):
                     self.calls.append(f"plan {arm} {body.id}" + (" what-if" if at is not None else ""))
                     return arm, T
-        raise StepFailure("no_path", f"{body.id}: no arm reaches both where it lies and its target")
+        raise StepFailure(self.reason, f"{body.id}: no arm reaches both where it lies and its target")
 
     def go_home(self, arm):
         self.calls.append(f"home {arm}")
 
 
-def test_a_part_one_arm_reaches_is_handed_to_the_arm_that_reaches_its_slot(tmp_path):
+@pytest.mark.parametrize("reason", ["no_path", "no_ik"])
+def test_a_part_one_arm_reaches_is_handed_to_the_arm_that_reaches_its_slot(tmp_path, reason):
     meshes = _stool()
     graph = {"steps": [{"id": 0, "children": [[0], [1]]}], "equivalence": []}
     images = {0: tmp_path / "m0.png"}
@@ -311,13 +313,14 @@ def test_a_part_one_arm_reaches_is_handed_to_the_arm_that_reaches_its_slot(tmp_p
 
     def cell():
         c = ReachCell(meshes)
+        c.reason = reason  # the planner's word for it: no path, or no IK solution for any symmetric target
         c.world["p0"] = make_pose((0.3, 0.0, 0.0))  # every corner of the seat at x > 0.1: the right arm's only
         c.world["p1"] = make_pose((-0.6 - 0.15, 0.0, 0.0))  # the leg stands at x = -0.6: the left arm's only
         del c.world["p2"], c.world["p3"]  # not in this job
         return c
 
     without = runner(cell(), "no_table").run()  # nowhere to set it down: the step fails with the reason
-    assert without["steps_done"] == 0 and without["failed"]["reason"].startswith("no_path")
+    assert without["steps_done"] == 0 and without["failed"]["reason"].startswith(reason)
 
     c = cell()
     r = runner(c, "table", table_size=(1.2, 0.8, 0.05))

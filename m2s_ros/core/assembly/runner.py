@@ -625,9 +625,10 @@ class AssemblyRunner:
                 try:
                     arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
                 except StepFailure as e:
-                    # one arm may reach the part and the other its slot: set it down where both can
-                    if e.reason not in ("no_path", "no_grasp") or not self._hand_over(k, total, c, arms, variants,
-                                                                                       base, poses):
+                    # one arm may reach the part and the other its slot (or none its slot from where the part lies
+                    # and holds it: no_ik): set it down where both can
+                    if e.reason not in ("no_path", "no_grasp", "no_ik") or not self._hand_over(
+                            k, total, c, arms, variants, base, poses):
                         raise
                     arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
             else:
