@@ -42,8 +42,9 @@ MAX_BODIES = 256
 QOS_CAMERA = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 PARAMS = (
-    ParamSpec("frame_timeout_s", 10.0, "s a capture waits for a depth image taken after the request (one camera "
-              "period and a render on the loaded 2-core machine can take seconds); applies from the next capture",
+    ParamSpec("frame_timeout_s", 30.0, "s a capture waits for a depth image taken after the request (one camera "
+              "period and a render, seconds on the loaded 2-core machine; 10 s ran out twice in 16 main-job runs); "
+              "applies from the next capture",
               range=(0.1, 120.0), live=True),
     ParamSpec("oracle", False, "ORACLE mode, for evaluation only: candidates from the simulator's "
               "/sim/camera/segmentation instead of segmentation (replies say so)"),
@@ -157,8 +158,12 @@ class ScenePerceptionNode(M2SNode):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     what = "no depth image yet" if self.frame.depth is None else "no new depth image"
+                    newest = ""
+                    if self.frame.depth is not None:  # says whether frames stopped, or came stamped too early
+                        newest = (f" (the newest received {time.monotonic() - self.frame.depth_time:.1f} s ago, "
+                                  f"stamped {taken_after - self.frame.depth_stamp:.1f} s before the request)")
                     raise JsonServiceError("no_camera", f"{what} on /camera/depth/image_raw within "
-                                                        f"{self.frame_timeout:.1f} s")
+                                                        f"{self.frame_timeout:.1f} s{newest}")
                 self._new_frame.wait(timeout=left)
             f = self.frame
             K = f.K if f.K is not None else self.cell.camera.K
