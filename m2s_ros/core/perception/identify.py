@@ -352,9 +352,7 @@ class Identifier:
         if body is None:
             raise KeyError(body_id)
         cm = self.classes[body.shape_class]
-        G = np.eye(4)
-        G[:3, :3] = body.G_rep
-        T0 = T_prior @ body.T_body_canon @ G  # T_world_repcanon (the inverse of _body_pose)
+        T0 = _repcanon_pose(T_prior, body)
         _c, fg, d = segment_scene(depth, K, T_world_optical, self.segment_params)
         obs = Observation(d, K, T_world_optical)
         lo, hi = _world_bounds(cm, T0, max_shift_m)
@@ -365,7 +363,7 @@ class Identifier:
             return Located(None, n_inliers=len(pts), reason=f"{len(pts)} points near the expected pose")
         cloud = _o3d_cloud(pts).voxel_down_sample(p.voxel_fine_m)
         T = _icp(cloud, cm.fine, T0, [0.5 * max_shift_m, 3 * p.voxel_fine_m, 1.5 * p.voxel_fine_m], [20, 15, 15])
-        T = _fit_ends(cm, pts, T, p.inlier_m)
+        T = _fit_ends(cm, pts, T, p.inlier_m, p.slide_min_aspect)
         h = self._score(cm, pts, T, obs, cm.proj_points, p.image_scale)
         T_body = _body_pose(T, body)
         c0, c1 = transform_points(T_prior, body.centroid[None])[0], transform_points(T_body, body.centroid[None])[0]
@@ -664,18 +662,18 @@ class Identifier:
     def _expected_hyps(self, cm: ClassModel, pts: np.ndarray, obs: Observation) -> list[Hypothesis]:
         """Coarse poses of class `cm` where an expected body of it should be, if these points reach there."""
         out = []
+        coarse = None
         for b in self.bodies:
             T = self._expected.get(b.id)
             if T is None or b.shape_class != cm.index:
                 continue
-            G = np.eye(4)
-            G[:3, :3] = b.G_rep
-            T0 = T @ b.T_body_canon @ G  # T_world_repcanon (the inverse of _body_pose)
+            T0 = _repcanon_pose(T, b)
             lo, hi = _world_bounds(cm, T0, self.params.remove_m)
             near = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
             if len(near) < self.params.min_inliers:
                 continue
-            coarse = _o3d_cloud(pts).voxel_down_sample(self.params.voxel_coarse_m)
+            if coarse is None:
+                coarse = _o3d_cloud(pts).voxel_down_sample(self.params.voxel_coarse_m)
             out.append(self._coarse(cm, coarse, T0, obs))
         return out
 
@@ -927,7 +925,8 @@ def _top_patches(points: np.ndarray, voxel: float, band_m: float = 0.006, min_po
     return out
 
 
-def _fit_ends(cm: ClassModel, pts: np.ndarray, T_world_canon: np.ndarray, tol: float) -> np.ndarray:
+def _fit_ends(cm: ClassModel, pts: np.ndarray, T_world_canon: np.ndarray, tol: float, min_aspect: float
+              ) -> np.ndarray:
     """A stick's pose moved along its axis so that one of its ends meets the end of the seen points there.
 
     Point-to-plane ICP hardly feels a stick's axis (only its small end faces do). The points on its long faces end
@@ -936,7 +935,7 @@ def _fit_ends(cm: ClassModel, pts: np.ndarray, T_world_canon: np.ndarray, tol: f
     model, against 3.4 mm for the mean of both ends)."""
     ext = np.ptp(cm.rep.canon_points, axis=0)
     a = int(np.argmax(ext))
-    if ext[a] < 2.5 * np.sort(ext)[-2]:
+    if ext[a] < min_aspect * np.sort(ext)[-2]:
         return T_world_canon
     lo, hi = cm.rep.canon_points.min(0), cm.rep.canon_points.max(0)
     q = transform_points(invert(T_world_canon), pts)
@@ -1007,6 +1006,13 @@ def _body_pose(T_world_repcanon: np.ndarray, body: BodyModel) -> np.ndarray:
     G = np.eye(4)
     G[:3, :3] = body.G_rep
     return T_world_repcanon @ invert(G) @ invert(body.T_body_canon)
+
+
+def _repcanon_pose(T_world_body: np.ndarray, body: BodyModel) -> np.ndarray:
+    """T_world_repcanon of a class member at T_world_body: the inverse of `_body_pose`."""
+    G = np.eye(4)
+    G[:3, :3] = body.G_rep
+    return T_world_body @ body.T_body_canon @ G
 
 
 def _icp(src: Any, tgt: Any, T_world_canon: np.ndarray, dists: list[float], iters: list[int],
