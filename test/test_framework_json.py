@@ -164,3 +164,33 @@ def test_every_service_of_a_node_resends_on_timeout(echo) -> None:
     node, _ = echo
     wrapped = {s.srv_name for s in node.services if s.send_response.__qualname__.startswith("resend_on_timeout")}
     assert {"/echo_test/move", "/echo_test/health", "echo_test/set_parameters"} <= wrapped
+
+
+def test_a_params_file_is_parsed_once_by_rcl_and_read_from_the_parameters(monkeypatch) -> None:
+    """With `--params-file` (as the orchestrator starts every node) the node takes its values from its ROS
+    parameters, which rcl parsed; it does not read the file again, and the values are those of the file."""
+    import rclpy
+    from rclpy.context import Context
+
+    from m2s_ros.core import cell_config
+    from m2s_ros.ros import framework
+
+    config = cell_config.default_config_path()
+    expected = cell_config.load_params(config, "motion_planner")
+
+    def refuse(*_a, **_k):
+        raise AssertionError("the params file was parsed a second time")
+
+    monkeypatch.setattr(framework, "load_params", refuse)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN, args=["x", "--ros-args", "--params-file", str(config)])
+    try:
+        node = M2SNode("motion_planner", context=ctx)
+        try:
+            # rcl's YAML and PyYAML agree on every value: the `/**` section merged with the node's own
+            assert json.loads(dumps(node.params)) == json.loads(dumps(expected))
+            assert np.array_equal(node.cell.table_size, cell_config.CellConfig.from_params(expected).table_size)
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)

@@ -45,6 +45,16 @@ def test_cell_up_and_down(tmp_path):
     services = [_m2s("service", "list").stdout for _ in range(2)]
     assert services[0] == services[1] and "/sim/spawn" in services[0] and "/cell_sim/health" in services[0]
     assert "m2s_cli_" not in services[0] and "m2s_orchestrator_probe" not in services[0]
+    # the answers came from the cell's graph cache (its probe's view), and agree with a discovery of our own
+    from m2s_ros.ros.graph_cache import graph_cache_file, read_graph_cache
+
+    cached = read_graph_cache(DOMAIN)
+    assert cached is not None and cached.nodes == {"/cell_sim"}
+    assert services[0].split() == sorted(name for name, _ in cached.services)
+    own = subprocess.run([sys.executable, "-c", "import sys, m2s_ros.cli.ros_tool as t; "
+                          "t.read_graph_cache = lambda *a, **k: None; sys.exit(t.main(['service', 'list']))"],
+                         capture_output=True, text=True, timeout=60, env={**env, "ROS_DOMAIN_ID": str(DOMAIN)})
+    assert own.stdout == services[0], own.stderr
     down = subprocess.run([sys.executable, "-m", "m2s_ros.cli.cell", "down", "--domain-id", str(DOMAIN)],
                           capture_output=True, text=True, timeout=30, env=env)
     if down.returncode != 0:
@@ -53,6 +63,7 @@ def test_cell_up_and_down(tmp_path):
     assert down.returncode == 0, down.stderr + out
     assert up.returncode == 0, out
     assert (tmp_path / "cell_sim.log").exists()
+    assert not graph_cache_file(DOMAIN).exists()  # a stopped cell leaves no cache to be trusted
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,12 @@ import sys
 import time
 from pathlib import Path
 
-from m2s_ros.core.cell_config import REPO_ROOT
+from m2s_ros.ros.graph_cache import cell_pid_file, graph_cache_file
 from m2s_ros.ros.orchestrator import DEFAULT_NODES, NodeStartError, Orchestrator
 
 log = logging.getLogger("m2s_ros.cell")
 
 
-def _pid_file(domain_id: int) -> Path:
-    return REPO_ROOT / "runs" / f"cell-domain{domain_id}.pid"
 
 
 def _domain(arg: int | None) -> int:
@@ -28,7 +26,7 @@ def cmd_up(a: argparse.Namespace) -> int:
     nodes = [n.strip() for n in a.nodes.split(",") if n.strip()] if a.nodes else DEFAULT_NODES
     domain = _domain(a.domain_id)
     orch = Orchestrator(nodes=nodes, config=a.config, domain_id=domain, max_restarts=a.max_restarts,
-                        run_dir=Path(a.run_dir) if a.run_dir else None)
+                        run_dir=Path(a.run_dir) if a.run_dir else None, graph_cache=graph_cache_file(domain))
     print(f"m2s-cell: domain {domain}, config {orch.config}, logs in {orch.run_dir}", flush=True)
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -43,9 +41,12 @@ def cmd_up(a: argparse.Namespace) -> int:
         return 1
     for n in orch.nodes:
         print(f"  {n.name:<20} pid {n.pid}", flush=True)
-    pid_file = _pid_file(domain)
+    pid_file = cell_pid_file(domain)
     pid_file.parent.mkdir(parents=True, exist_ok=True)
     pid_file.write_text(str(os.getpid()))
+    if not orch.settle_graph_cache():
+        print("m2s-cell: the graph cache does not hold the whole cell yet; `m2s ... list` discovers for itself",
+              flush=True)
     print("m2s-cell: all nodes up; Ctrl-C to stop", flush=True)
     try:
         orch.run()
@@ -59,7 +60,7 @@ def cmd_up(a: argparse.Namespace) -> int:
 
 
 def cmd_down(a: argparse.Namespace) -> int:
-    pid_file = _pid_file(_domain(a.domain_id))
+    pid_file = cell_pid_file(_domain(a.domain_id))
     if not pid_file.exists():
         print(f"m2s-cell: no running cell in domain {_domain(a.domain_id)}", file=sys.stderr)
         return 1

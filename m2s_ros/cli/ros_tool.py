@@ -11,11 +11,13 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-# A fresh process has no graph cache (ros2cli keeps one in its daemon): listings wait until discovery settles, i.e.
+from m2s_ros.ros.graph_cache import GraphView, cell_pid_file, graph_view, read_graph_cache
+
+# A cell from `m2s-cell up` keeps a graph cache (ros2cli keeps one in its daemon): listings answer from it at once.
+# Without one (or while it is incomplete) a fresh process waits until discovery settles, i.e.
 # consecutive answers agree for STABLE_S after at least DISCOVERY_WAIT_S. When `m2s-cell up` runs the cell in this
 # domain its roster says which nodes must be there, so the wait ends once they and their services are (ROSTER_*).
 DISCOVERY_WAIT_S = 2.0   # without a roster: at least this long before an answer counts ...
@@ -24,30 +26,12 @@ ROSTER_WAIT_S = 0.4
 ROSTER_STABLE_S = 0.5
 POLL_S = 0.1
 MAX_DISCOVERY_S = 12.0   # give up waiting and answer with what is known
-# The tool's own nodes and the orchestrator's readiness probe are not part of the cell; names starting with "_" are
-# hidden by ROS convention (ros2cli hides its `_ros2cli_` nodes the same way). `--all` shows them.
-HIDDEN_NODE_PREFIXES = ("m2s_cli_", "m2s_orchestrator_probe", "_")
-UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"  # rmw's name for an endpoint whose node is not known yet
-NODE_SERVICES = ("get_parameters", "list_parameters", "health")  # /<node>/<these> imply that node exists
-
-
-def is_hidden_node(name: str) -> bool:
-    """True for the tool's own nodes and the orchestrator probe (a bare node name, no namespace)."""
-    return name.startswith(HIDDEN_NODE_PREFIXES)
-
-
-def _hidden_path(name: str) -> bool:
-    """True for a service or topic under a hidden node's private namespace (/m2s_cli_123/get_parameters, ...)."""
-    parts = name.strip("/").split("/")
-    return len(parts) > 1 and is_hidden_node(parts[0])
 
 
 def cell_roster(domain_id: int) -> frozenset[str] | None:
     """The nodes that `m2s-cell up` runs in `domain_id` (its pid file, its children's `__node:=` arguments), or None."""
-    # the pid file of m2s_ros.cli.cell._pid_file, named here: importing that module costs seconds (scipy)
-    pid_file = Path(__file__).resolve().parents[2] / "runs" / f"cell-domain{domain_id}.pid"
     try:
-        pid = int(pid_file.read_text())
+        pid = int(cell_pid_file(domain_id).read_text())
         children = " ".join(f.read_text() for f in Path(f"/proc/{pid}/task").glob("*/children")).split()
     except (OSError, ValueError):
         return None  # no cell started by `m2s-cell up` here (or not Linux): fall back to waiting for stability
@@ -59,16 +43,6 @@ def cell_roster(domain_id: int) -> frozenset[str] | None:
             continue
         names |= {"/" + a[len(b"__node:="):].decode() for a in args if a.startswith(b"__node:=")}
     return frozenset(names) or None
-
-
-@dataclass(frozen=True)
-class GraphView:
-    """What the tool can say about the graph at one moment (hidden nodes left out unless asked)."""
-
-    nodes: frozenset[str]
-    topics: frozenset[tuple[str, tuple[str, ...]]]
-    services: frozenset[tuple[str, tuple[str, ...]]]
-    settled: bool  # every endpoint has a known node and every node-named service has its node
 
 
 def msg_to_dict(msg: Any, max_array: int = 16) -> Any:
@@ -110,51 +84,45 @@ def fill_msg(msg: Any, data: dict[str, Any]) -> Any:
 
 
 class _Tool:
+    """The tool's own ROS node, started on first use: a listing answered from the cell's graph cache needs none."""
+
     def __init__(self) -> None:
+        self._node: Any = None
+        self._executor: Any = None
+
+    def _start(self) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
         rclpy.init()
         self.rclpy = rclpy
-        self.node = rclpy.create_node(f"m2s_cli_{os.getpid()}")
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(self.node)
+        self._node = rclpy.create_node(f"m2s_cli_{os.getpid()}")
+        self._executor = SingleThreadedExecutor()
+        self._executor.add_node(self._node)
+
+    @property
+    def node(self) -> Any:
+        if self._node is None:
+            self._start()
+        return self._node
+
+    @property
+    def executor(self) -> Any:
+        if self._executor is None:
+            self._start()
+        return self._executor
 
     def view(self, show_all: bool = False) -> GraphView:
         """The graph as this node's cache holds it now."""
-        n = self.node
-        me = n.get_name()
-        settled = True
-        nodes: set[str] = set()
-        for name, ns in n.get_node_names_and_namespaces():
-            if name == me or (is_hidden_node(name) and not show_all):
-                continue
-            nodes.add(f"{ns.rstrip('/')}/{name}")
-            try:  # every node publishes /rosout: a node without a known publisher is not fully discovered yet
-                settled &= bool(n.get_publisher_names_and_types_by_node(name, ns))
-            except Exception:  # noqa: BLE001 - the node left between the two calls
-                settled = False
-        topics = set()
-        for name, types in n.get_topic_names_and_types():
-            infos = n.get_publishers_info_by_topic(name) + n.get_subscriptions_info_by_topic(name)
-            if any(i.node_name == UNKNOWN_NODE for i in infos):
-                settled = False  # the endpoint is known, its node (ros_discovery_info) not yet
-            owners = [i.node_name for i in infos if i.node_name != UNKNOWN_NODE]
-            if show_all or not owners or any(o != me and not is_hidden_node(o) for o in owners):
-                topics.add((name, tuple(types)))
-        services = set()
-        for name, types in n.get_service_names_and_types():
-            if not show_all and (_hidden_path(name) or name.startswith(f"/{me}/")):
-                continue
-            services.add((name, tuple(types)))
-            owner, _, leaf = name.rpartition("/")
-            if leaf in NODE_SERVICES and owner and owner not in nodes:
-                settled = False  # a node's own service arrived before the node's entry
-        return GraphView(frozenset(nodes), frozenset(topics), frozenset(services), settled)
+        return graph_view(self.node, show_all)
 
     def discover(self, show_all: bool = False) -> GraphView:
         """Spin until consecutive views agree and are settled (and hold the cell's roster); at most MAX_DISCOVERY_S."""
-        roster = cell_roster(int(os.environ.get("ROS_DOMAIN_ID", "0")))
+        domain = int(os.environ.get("ROS_DOMAIN_ID", "0"))
+        cached = read_graph_cache(domain, show_all)
+        if cached is not None:  # the running cell's probe has seen the whole graph: answer at once
+            return cached
+        roster = cell_roster(domain)
         min_wait, stable = (DISCOVERY_WAIT_S, STABLE_S) if roster is None else (ROSTER_WAIT_S, ROSTER_STABLE_S)
         start = time.monotonic()
         last: GraphView | None = None
@@ -163,8 +131,7 @@ class _Tool:
             self.executor.spin_once(timeout_sec=POLL_S)
             now = time.monotonic()
             v = self.view(show_all)
-            services = {name for name, _ in v.services}
-            complete = v.settled and (roster is None or all(r in v.nodes and f"{r}/health" in services for r in roster))
+            complete = v.complete(roster)
             if last is None or (v.nodes, v.topics, v.services) != (last.nodes, last.topics, last.services):
                 last, same_since = v, now
             elif complete and now - start >= min_wait and now - same_since >= stable:
@@ -205,7 +172,9 @@ class _Tool:
         )
 
     def close(self) -> None:
-        self.node.destroy_node()
+        if self._node is None:
+            return
+        self._node.destroy_node()
         if self.rclpy.ok():
             self.rclpy.shutdown()
 

@@ -259,8 +259,12 @@ class M2SNode(Node):
         self._declaring: set[str] = set()
         if not self.has_parameter("config_file"):
             self.declare_parameter("config_file", str(default_config_path()))
-        config_file = self.get_parameter("config_file").value or str(default_config_path())
-        self.params: dict[str, Any] = load_params(config_file, self.get_name())
+        self.params: dict[str, Any] = {}
+        if not any(name.startswith("cell.") for name in self._parameters):
+            # started without a params file (`ros2 run`, in-process tests): read config_file; with `--params-file`
+            # rcl has parsed it already (the `/**` section merged with the node's), so it is not read again
+            config_file = self.get_parameter("config_file").value or str(default_config_path())
+            self.params = load_params(config_file, self.get_name())
         self._overlay_ros_parameters()
         self.cell = CellConfig.from_params(self.params)
         self.create_service(Trigger, f"/{self.get_name()}/health", self._on_health, callback_group=self.cb_group)
@@ -271,9 +275,10 @@ class M2SNode(Node):
 
     # -- parameters -----------------------------------------------------------------------------------------
     def _overlay_ros_parameters(self) -> None:
-        """Command-line `-p name:=value` overrides win over the file (dotted names = nested keys)."""
+        """The node's ROS parameters (params file and `-p name:=value`, dotted names = nested keys) over what was
+        read from config_file."""
         for name, param in self._parameters.items():
-            if name in ("config_file", "use_sim_time") or param.value is None:
+            if name in ("config_file", "use_sim_time", "start_type_description_service") or param.value is None:
                 continue
             _nested_set(self.params, name, param.value)
 

@@ -32,6 +32,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from m2s_ros.core.cell_config import REPO_ROOT, default_config_path
+from m2s_ros.ros.graph_cache import GraphCacheWriter
 
 log = logging.getLogger("m2s_ros.orchestrator")
 
@@ -122,6 +123,7 @@ class Orchestrator:
         node_args: dict[str, list[str]] | None = None,
         restart_window_s: float = 60.0,
         discovery_range: str | None = None,
+        graph_cache: Path | None = None,
     ):
         names = nodes or DEFAULT_NODES
         unknown = [n for n in names if n not in NODE_MODULES]
@@ -147,6 +149,8 @@ class Orchestrator:
         self._events = open(self.run_dir / "orchestrator.jsonl", "a")
         self._ctx: Context | None = None
         self._probe = None
+        # the graph the long-lived probe sees, for `m2s ... list` (ros2cli's daemon); written while run() supervises
+        self._graph_cache = GraphCacheWriter(graph_cache, {f"/{n.name}" for n in self.nodes}) if graph_cache else None
 
     # -- events -----------------------------------------------------------------------------------------------
     def _event(self, kind: str, **fields: object) -> None:
@@ -160,8 +164,7 @@ class Orchestrator:
         cmd = [
             sys.executable, "-m", node.module, "--ros-args",
             "-r", f"__node:={node.name}",
-            "--params-file", str(self.config),
-            "-p", f"config_file:={self.config}",
+            "--params-file", str(self.config),  # parsed once, by rcl: the node reads its values from its parameters
             *node.extra_args,
         ]
         node.log_file = open(node.log_path, "a")
@@ -272,10 +275,28 @@ class Orchestrator:
                     restarted.append(n.name)
         return restarted
 
+    def settle_graph_cache(self, timeout_s: float = 15.0, poll_s: float = 0.1) -> bool:
+        """Keep the graph cache until it holds the whole cell (so listings are complete once the cell says ready);
+        False when it did not within `timeout_s` (listings then discover for themselves)."""
+        if self._graph_cache is None:
+            return False
+        deadline = time.monotonic() + timeout_s
+        probe = self._probe_node()
+        while time.monotonic() < deadline:
+            self._exec.spin_once(timeout_sec=poll_s)
+            if self._graph_cache.update(probe):
+                return True
+        return False
+
     def run(self, poll_s: float = 0.2) -> None:
         """Supervise until stop() is called (from a signal handler or another thread)."""
         while not self._stopping.wait(poll_s):
             self.supervise_once()
+            if self._graph_cache is not None:
+                try:
+                    self._graph_cache.update(self._probe_node())
+                except Exception as e:  # noqa: BLE001 - the cache is a convenience; supervision goes on
+                    log.warning("graph cache not written: %s: %s", type(e).__name__, e)
 
     def stop(self, grace_s: float = 4.0) -> None:
         """Stop every node in reverse start order: SIGINT, then SIGTERM, then SIGKILL."""
@@ -298,6 +319,8 @@ class Orchestrator:
                     self._event("stopped", node=n.name, code=n.proc.returncode)
                 if n.log_file:
                     n.log_file.close()
+        if self._graph_cache is not None:
+            self._graph_cache.remove()
         if self._probe is not None:
             self._probe.destroy_node()
             rclpy.shutdown(context=self._ctx)
