@@ -234,3 +234,58 @@ def test_a_part_is_merged_at_its_design_relation_to_the_base_even_when_pressing_
         legs = design.parts[f"p{leg}"].symmetries
         err = min(pose_error(cell.world["p0"] @ base.offsets[leg] @ S, cell.world[f"p{leg}"])[0] for S in legs)
         assert err < 1e-6, (leg, err)
+
+
+class SearchingCell(DesignCell):
+    """A cell whose arm can back a part off its mate and insert it again (the insertion search's `reinsert`); every
+    placement, first or again, lands `place_error` from where it was sent, as a biased estimate would."""
+
+    def __init__(self, meshes, design, place_error=None):
+        super().__init__(meshes, design, place_error)
+        self.tries: list[np.ndarray] = []
+
+    def reinsert(self, arm, body, T):
+        self.tries.append(T.copy())
+        self.place(arm, body, T)
+
+
+def _search_runner(tmp_path, cell, meshes, name="search"):
+    return AssemblyRunner(port=cell, record=RunRecord(tmp_path / name), meshes=meshes, graph=GRAPH,
+                          manual_images={}, arms=["left_arm", "right_arm"], points_per_component=512,
+                          pose_source="ground_truth", table_size=(1.2, 0.8, 0.05), search_step=0.007, search_rings=2)
+
+
+def test_the_insertion_search_finds_the_slot_a_biased_placement_misses(tmp_path, meshes, design):
+    """Every placement lands 12 mm off (outside the 10 mm capture range): the search's rings find the slot, the
+    world fastens each leg exactly at its design pose, and the step's later legs go in at their first try."""
+    cell = SearchingCell(meshes, design, place_error=make_pose((0.012, 0.0, 0.0)))
+    summary = _search_runner(tmp_path, cell, meshes).run()
+    assert summary["steps_done"] == 3 and summary["matches_design"] is True, summary["failed"]
+    parts = [d for step in summary["design"] for d in step["parts"]]
+    assert all(d["matches"] and d["position_error_mm"] < 10.0 for d in parts)  # the error the world took it at
+    for leg in LEGS:  # ... and fastened exactly at a design pose
+        j = design.judge_fastening(leg, "p0", {leg: cell.world[leg]}, {"p0": cell.world["p0"]})
+        assert j.ok and j.position_error < 1e-6
+    events = [json.loads(line) for line in (tmp_path / "search" / "events.jsonl").read_text().splitlines()]
+    searches = [e for e in events if e["event"] == "insertion_search"]
+    assert len(searches) == 4 and all(e["found"] for e in searches)
+    # the first leg searched the rings; leg 2 (same step) tried the first leg's correction first and went in
+    assert searches[0]["tries"] > 1 and searches[1]["tries"] == 1
+    assert searches[1]["offset_mm"] == searches[0]["offset_mm"]
+
+
+def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_worlds_error(tmp_path, meshes,
+                                                                                             design):
+    """A part turned 10 deg is not taken at any offset: off_target, nothing fastened, the arm lets go. The offsets
+    tried are fixed in advance: two different errors give the same sequence of tries."""
+    turned = make_pose(np.zeros(3), Rotation.from_euler("x", 10, degrees=True).as_quat())
+    runs = []
+    for name, error in (("turned", turned), ("far", make_pose((0.05, 0.0, 0.0)))):
+        cell = SearchingCell(meshes, design, place_error=error)
+        summary = _search_runner(tmp_path, cell, meshes, name=name).run()
+        assert summary["steps_done"] == 0 and summary["failed"]["reason"].startswith("off_target")
+        assert not any(c.startswith("fasten") for c in cell.calls) and "release" in cell.calls[-1]
+        assert len(cell.tries) == 18  # rings of 6 and 12
+        runs.append(cell.tries)
+    for a, b in zip(*runs):
+        assert np.allclose(a, b)

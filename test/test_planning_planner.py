@@ -160,3 +160,33 @@ def test_free_motions_keep_their_padding_where_they_can(planner):
     res = mp.plan_move("left_arm", sc, cell.arms["left_arm"].home, goal_pose=T)
     assert res.ok, res.message
     assert res.stats["padding"] == 0.0
+
+
+def test_a_reinsertion_from_contact_backs_off_and_goes_in_again_in_straight_lines(planner):
+    """The insertion search's try: from where the stick was inserted, against a mate it touches, the carry is one
+    short straight tool move (no free motion could start in contact) and the stick ends at the new target."""
+    cell, mp = planner
+    sc = scene(cell)
+    arm, part = "left_arm", "stick"
+    target = at([-0.05, 0.28, 0.015], 1.4)
+    pick = mp.plan_pick(arm, part, sc, cell.arms[arm].home)
+    held = Holding(part, pick.T_tool_mesh, pick.width)
+    place = mp.plan_place(arm, held, target, sc, pick.q_end)
+    assert place.ok, (place.reason, place.message)
+    # a block the stick's end presses into (2 mm) at its target: its mate
+    axis = np.array([np.cos(1.4), np.sin(1.4), 0.0])
+    end = np.array([-0.05, 0.28, 0.015]) + (0.2 + 0.03 - 0.002) * axis
+    sc.parts["block"] = ScenePart("block", at(end, 1.4), [box([0.06, 0.06, 0.03])])
+    q_in = place.insert.q[-1]
+    shifted = make_pose((0.007, 0.0, 0.0)) @ target
+    kin = mp.kin[arm]
+    blocked = mp.plan_place(arm, held, shifted, sc, q_in)  # no mate named: in contact, nothing can start
+    assert not blocked.ok
+    again = mp.plan_place(arm, held, shifted, sc, q_in, mating=["block"], backoff=0.01)
+    assert again.ok, (again.reason, again.message)
+    assert np.allclose(again.carry.q[0], q_in)
+    tool = [kin.fk(q)[:3, 3] for q in again.carry.q]
+    assert max(np.linalg.norm(p - tool[0]) for p in tool) < 0.02  # a few mm up and across, not a detour
+    assert np.allclose(kin.fk(again.insert.q[-1]) @ pick.T_tool_mesh, shifted, atol=2e-3)
+    for t in (again.carry, again.insert, again.retreat):
+        assert not check_limits(t, cell.limits)

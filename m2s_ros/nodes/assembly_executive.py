@@ -54,6 +54,14 @@ PARAMS = (
     ParamSpec("look_in_hand", True, "after each lift, look for the held part with the camera (/perception/locate) "
               "and plan its place from where it sits in the hand: the grasp moves it and perception had it a few mm "
               "off; not seen or not confirmed: the planned grasp is kept", live=True),
+    ParamSpec("insertion_search_step", 0.007, "m between the tries of the insertion search: a part the world does "
+              "not take is backed off and inserted again at offsets across the insertion axis (rings of 6, 12, ...), "
+              "as a compliant insertion finds its hole; only the world's yes or no is used. 0: no search",
+              range=(0.0, 0.02), live=True),
+    ParamSpec("insertion_search_rings", 2, "rings of the insertion search (1 + 6 + 12 tries with 2)", range=(0, 4),
+              live=True),
+    ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
+              range=(0.002, 0.05), live=True),
 )
 PERSISTED = ("job", "run_root")  # run-time settings a restarted node gets back (crash-only)
 
@@ -71,6 +79,7 @@ class RosCellPort:
         self.poses: dict[str, np.ndarray] = {}  # last known world pose per body id
         self.bodies: dict[str, Body] = {}
         self.retreat: dict[str, dict] = {}
+        self.placed_grasp: dict[str, dict | None] = {}  # arm -> the grasp its last place was planned with
         self.held: dict[str, str] = {}
         self._plans: dict[str, tuple[str, dict, dict]] = {}  # body -> (arm, pick plan, place plan)
         self.mating: dict[str, list[str]] = {}  # body -> bodies it may touch at its target (the step's base)
@@ -290,6 +299,7 @@ class RosCellPort:
                 plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
             except JsonServiceError as e:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
+        self.placed_grasp[arm] = plan.get("object_in_tool")
         self._execute(arm, self._trajectory(plan, "carry"))
         insert = self._trajectory(plan, "insert")
         if insert:
@@ -298,6 +308,29 @@ class RosCellPort:
             res = self._execute(arm, insert, guarded=self.node.guarded_insertion)
             if res.get("contact"):
                 self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""))
+        self.retreat[arm] = self._trajectory(plan, "retreat")
+
+    def reinsert(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
+        """A try of the insertion search: the held part, in contact with its mate, backed off, moved across and
+        inserted again at T_world_target with the grasp of its place (planned from the arm's joints now)."""
+        req = {"arm": arm, "target_pose": pose_to_json(T_world_target), "mating": self.mating.get(body.id, []),
+               "backoff": float(self.node.insertion_backoff)}
+        grasp = self.placed_grasp.get(arm)
+        req.update({"object_in_tool": grasp} if grasp and grasp["part"] == body.id else {"part": body.id})
+        for attempt in (0, 1):
+            try:
+                plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
+            except JsonServiceError as e:
+                raise StepFailure(_PLAN_REASONS.get(e.code, e.code), f"re-insert {body.id} with {arm}: {e.message}") \
+                    from e
+            try:
+                self._execute(arm, self._trajectory(plan, "carry"))
+                break
+            except StepFailure as e:  # planned from a state the driver had already left: once more
+                if attempt or "trajectory_discontinuity" not in e.message:
+                    raise
+                time.sleep(0.5)
+        self._execute(arm, self._trajectory(plan, "insert"))
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
     def _sim_id(self, body_id: str) -> str:
@@ -552,6 +585,9 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
+        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff"):
+            if name in values:
+                setattr(self, name, values[name])
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # a run under way keeps its job and run folder: both are read again by the next /assemble
@@ -643,7 +679,9 @@ class AssemblyExecutive(M2SNode):
             pose_source=job.pose_source, position_tolerance=job.position_tolerance,
             angle_tolerance=job.angle_tolerance, seed=job.layout_seed,
             progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel,
-            table_size=self.cell.table_size, min_pose_confidence=job.min_pose_confidence)
+            table_size=self.cell.table_size, min_pose_confidence=job.min_pose_confidence,
+            search_step=0.0 if port.hardware else float(self.insertion_search_step),
+            search_rings=int(self.insertion_search_rings))
         summary = runner.run()
         self._save_world(prepared, record)
         seconds = round(time.monotonic() - t0, 1)

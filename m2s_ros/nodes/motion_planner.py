@@ -242,7 +242,8 @@ class MotionPlannerNode(M2SNode):
                 held = Holding(held.part, invert(self.planner.kin[arm].fk(self._q_start(arm, req))) @ seen, held.width)
             plan = self.planner.plan_place(arm, held, check_pose(req["target_pose"], "target_pose", self.workspace),
                                            self._scene(arm, req.get("other_arm", "motion")), self._q_start(arm, req),
-                                           mating=req.get("mating", []), insertion_dir=self._direction(req))
+                                           mating=req.get("mating", []), insertion_dir=self._direction(req),
+                                           backoff=req.get("backoff"))
             if not plan.ok:
                 raise JsonServiceError(plan.reason, plan.message)
             self._register(arm, req, [plan.carry, plan.insert, plan.retreat])
@@ -252,6 +253,9 @@ class MotionPlannerNode(M2SNode):
             "segments": [self._seg("carry", plan.carry, names), self._seg("insert", plan.insert, names), _grip(False),
                          self._seg("retreat", plan.retreat, names)],
             "stats": _clean(plan.stats),
+            # the grasp this place was planned with (as seen in the hand, when seen_pose was given): a re-insertion
+            # passes it back
+            "object_in_tool": {"part": held.part, "T_tool_mesh": pose_to_json(held.T_tool_mesh), "width": held.width},
         }
 
     def _srv_move(self, req: dict[str, Any]) -> dict[str, Any]:

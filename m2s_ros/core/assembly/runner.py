@@ -34,6 +34,9 @@ log = logging.getLogger(__name__)
 # the `noisy` pose source: ground truth moved by this much per part (a check that wrong poses are never counted)
 NOISY_POSITION = 0.05  # m, at the part's centre
 NOISY_ANGLE = float(np.radians(20.0))
+# a try of the insertion search that cannot be planned is skipped, not the end of the step
+PLAN_FAILURES = frozenset({"no_path", "no_ik", "no_grasp", "no_straight_path", "straight_path_in_collision",
+                           "trajectory_limits"})
 
 
 class StepFailure(Exception):
@@ -100,6 +103,9 @@ class CellPort(Protocol):
 
     def release(self, arm: str) -> None: ...
 
+    # optional: `reinsert(arm, body, T_world_target)` backs the held, inserted part off its mate, moves it across and
+    # inserts it again at T_world_target (a try of the insertion search)
+
     def snapshot(self, path: Path) -> None: ...
 
 
@@ -119,7 +125,7 @@ class AssemblyRunner:
                  points_per_component: int = 1024, seed: int = 0,
                  progress: Callable[[int, int, str, str], None] | None = None,
                  cancel: threading.Event | None = None, table_size: Sequence[float] | None = None,
-                 min_pose_confidence: float = 0.5):
+                 min_pose_confidence: float = 0.5, search_step: float = 0.0, search_rings: int = 2):
         self.port, self.record, self.meshes, self.graph = port, record, meshes, graph
         self.manual_images, self.arms = manual_images, arms
         self.pose_source = pose_source
@@ -147,6 +153,9 @@ class AssemblyRunner:
         self._point_cache: dict[int, np.ndarray] = {}
         self._canonical_cache: dict[int, np.ndarray] = {}
         self.ended = False
+        # the insertion search (a port with `reinsert`): offsets across the insertion axis, 0: no search
+        self.search_step, self.search_rings = float(search_step), int(search_rings)
+        self._step_correction: np.ndarray | None = None  # the offset an earlier part of this step went in at
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -431,7 +440,7 @@ class AssemblyRunner:
         part is fastened at a design pose, or the step fails off_target with the measured error, nothing fastened."""
         self.progress(k - 1, total, "fasten", f"step {k}: fastening {c.id} to {base.id}")
         try:
-            judged = self.port.fasten(c, base) or {}
+            judged = self._fasten_searching(k, total, arm, c, base, target)
         except StepFailure as e:
             if e.details:
                 self._record_design(k, c, base, e.details, matches=False)
@@ -476,6 +485,54 @@ class AssemblyRunner:
             T_base = nearest_pose((judged["base_part_pose"] @ S @ invert(base.offsets[q])
                                    for S in self.base_variants(part)), T_world_base)
         self._merge(c, base, invert(T_base) @ achieved)
+
+    def search_offsets(self) -> list[np.ndarray]:
+        """World offsets (m) across the insertion axis (straight down): the offset an earlier part of this step went
+        in at first, then rings of 6, 12, ... points `search_step` apart. The world's measured error never steers it."""
+        out = []
+        if self._step_correction is not None:
+            out.append(self._step_correction)
+        for r in range(1, self.search_rings + 1):
+            n = 6 * r
+            for a in np.arange(n) * 2 * np.pi / n:
+                out.append(r * self.search_step * np.array([np.cos(a), np.sin(a), 0.0]))
+        return out
+
+    def _fasten_searching(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray
+                          ) -> dict[str, Any]:
+        """The world's verdict on the insertion. When it refuses off_target and the port can re-insert, a
+        peg-in-hole search, as a compliant insertion finds its hole: the part is backed off and inserted again at
+        fixed offsets across the insertion axis until the world takes it. Only the world's yes or no is used."""
+        reinsert = getattr(self.port, "reinsert", None)
+        try:
+            judged = self.port.fasten(c, base) or {}
+        except StepFailure as e:
+            if e.reason != "off_target" or reinsert is None or self.search_step <= 0:
+                raise
+            first = e
+            judged = None
+        tries, found = 0, None
+        if judged is None:
+            self.progress(k - 1, total, "search", f"step {k}: {c.id} did not go in; searching around its target")
+            for offset in self.search_offsets():
+                self._check_cancel()
+                tries += 1
+                try:
+                    reinsert(arm, c, make_pose(offset) @ target)
+                    judged = self.port.fasten(c, base) or {}
+                except StepFailure as e:
+                    if e.reason == "off_target" or e.reason in PLAN_FAILURES:
+                        continue  # not here (or that offset cannot be reached): the next one
+                    raise
+                found = offset
+                break
+            if found is not None:  # the step's next parts share the base's pose (and its error): tried first
+                self._step_correction = found
+            self.record.event("insertion_search", step=k, body=c.id, tries=tries, found=found is not None,
+                              **({"offset_mm": [round(1e3 * float(v), 1) for v in found]} if found is not None else {}))
+            if judged is None:
+                raise first
+        return judged
 
     def _twin_at(self, c: Body, base: Body, T_world_base: np.ndarray, T_seen: np.ndarray) -> str | None:
         """The part of `base` identical to one-part body `c` whose place `c` was seen at (centroids within the
@@ -596,6 +653,7 @@ class AssemblyRunner:
 
     def run_step(self, step: StepSpec, total: int) -> None:
         k = step.index
+        self._step_correction = None
         self.progress(k - 1, total, "perceive", f"step {k}: locating components {step.components}")
         comps = self._step_bodies(step.components)
         poses = self.port.locate(list(self.bodies.values()))

@@ -431,24 +431,24 @@ class MotionPlanner:
             return PickPlan(False, f.reason, f.message, stats={"total_ms": 1e3 * (time.perf_counter() - t0)})
 
     def plan_place(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
-                   q_start: Sequence[float], *, mating: Sequence[str] = (), insertion_dir: Sequence[float] = (0, 0, -1)) -> PlacePlan:
+                   q_start: Sequence[float], *, mating: Sequence[str] = (), insertion_dir: Sequence[float] = (0, 0, -1),
+                   backoff: float | None = None) -> PlacePlan:
         """Carry the held part to its target: pre-place, straight insertion (contact with `mating` parts allowed),
-        release, retreat."""
+        release, retreat. `backoff` (m): the part is in contact with its mate now (a try of the insertion search):
+        the carry is one straight tool move to `backoff` before the target, contact allowed, not a free motion."""
         t0 = time.perf_counter()
         try:
             self._arm(arm)
             q0 = np.asarray(q_start, float)
             d = np.asarray(insertion_dir, float)
             d = d / np.linalg.norm(d)
+            pre = self.preplace if backoff is None else float(backoff)
             T_tool_target = T_world_mesh_target @ invert(held.T_tool_mesh)
             T_pre = T_tool_target.copy()
-            T_pre[:3, 3] -= self.preplace * d
+            T_pre[:3, 3] -= pre * d
             closed = gripper_drive_for_width(held.width, self.limits)
             scene_c = PlanningScene(scene.parts, scene.arm_states, scene.arm_motions, {**scene.holding, arm: held})
             carry_checker = self._checker(arm, scene_c, held=held, gripper=closed)
-            q_pre = self._ik(arm, T_pre, q0, carry_checker)
-            path, st, carry = self._free_motion(
-                arm, q0, q_pre, lambda pad: self._checker(arm, scene_c, held=held, gripper=closed, padding=pad))
             # Insertion: the held part may touch its mating parts, and the table when it comes to rest on it.
             allowed = {frozenset((held.part, m)) for m in mating}
             body = self._group_body(scene_c, held.part)
@@ -456,8 +456,16 @@ class MotionPlanner:
             if target_pts[:, 2].min() < 0.005:
                 allowed.add(frozenset((held.part, TABLE_ID)))
             ins_checker = self._checker(arm, scene_c, held=held, gripper=closed, allowed=allowed)
+            if backoff is None:
+                q_pre = self._ik(arm, T_pre, q0, carry_checker)
+                path, st, carry = self._free_motion(
+                    arm, q0, q_pre, lambda pad: self._checker(arm, scene_c, held=held, gripper=closed, padding=pad))
+            else:  # out of contact and across in one straight line: a few mm, where a free motion cannot start
+                out = self._straight(arm, q0, self.kin[arm].fk(q0), T_pre, ins_checker)
+                q_pre, st = out[-1], {"carry": "straight"}
+                carry = self._trajectory(out, ins_checker, straight=True)
             ins = self._straight(arm, q_pre, T_pre, T_tool_target, ins_checker)
-            insert = self._slow(self._trajectory(ins, ins_checker, straight=True), ins, ins_checker, self.preplace)
+            insert = self._slow(self._trajectory(ins, ins_checker, straight=True), ins, ins_checker, pre)
             # Released: the part stays at its target; the open gripper backs out along the insertion direction.
             parts_after = dict(scene.parts)
             if held.part in parts_after:
