@@ -362,10 +362,10 @@ class AssemblyRunner:
     # -- hand-over through the table -------------------------------------------------------------------------------
     def staging_spots(self, c: Body, T_now: np.ndarray, slot: np.ndarray, others: list[np.ndarray],
                       clearance: float = 0.03, edge: float = 0.02, step: float = 0.05,
-                      max_spots: int = 8) -> list[np.ndarray]:
+                      max_spots: int = 8, min_apart: float = 0.08) -> list[np.ndarray]:
         """Poses of `c` lying as it lies now, moved (and turned a quarter about z) to free places on the table,
-        those on the centre line between the arms and near its slot first. `others`: world vertices of everything
-        else there."""
+        those on the centre line between the arms and near its slot first, at least `min_apart` apart. `others`:
+        world vertices of everything else there."""
         verts = np.concatenate([transform_points(T_now @ c.offsets[p], self.meshes[p].vertices) for p in c.parts])
         centre = verts.mean(0)
         half = self.table_xy / 2 - edge
@@ -386,7 +386,14 @@ class AssemblyRunner:
                     score = abs(x) + 0.25 * float(np.linalg.norm([x - slot[0], y - slot[1]]))
                     scored.append((float(score), M @ T_now))
         scored.sort(key=lambda d: d[0])
-        return [T for _, T in scored[:max_spots]]
+        # spread out: neighbouring grid spots fail for the same reason (the same obstacle, the same reach limit)
+        out: list[np.ndarray] = []
+        for _, T in scored:
+            if all(np.linalg.norm(T[:2, 3] - o[:2, 3]) >= min_apart for o in out):
+                out.append(T)
+                if len(out) == max_spots:
+                    break
+        return out
 
     def _hand_over(self, k: int, total: int, c: Body, arms: list[str], variants: list[np.ndarray], base: Body,
                    poses: dict[str, np.ndarray]) -> bool:
@@ -398,12 +405,18 @@ class AssemblyRunner:
         others = [np.concatenate([transform_points(poses[b.id] @ b.offsets[p], self.meshes[p].vertices)
                                   for p in b.parts]) for b in self.bodies.values() if b.id != c.id and b.id in poses]
         slot = self._centre(c.parts[0], variants[0] @ c.offsets[c.parts[0]])
-        for spot in self.staging_spots(c, poses[c.id], slot, others):
+        spots = self.staging_spots(c, poses[c.id], slot, others)
+        why: dict[str, int] = {}
+        for spot in spots:
             try:  # from the spot, can an arm take it to its slot? (planned with the part imagined there)
                 placer, _ = plan_transfer(arms, c, variants, mating=[base.id], at=spot)
-                # the other arm sets it down there, the placer holds still out of its way
+            except StepFailure as e:
+                why[f"to_slot:{e.reason}"] = why.get(f"to_slot:{e.reason}", 0) + 1
+                continue
+            try:  # the other arm sets it down there, the placer holds still out of its way
                 setter, spot = plan_transfer([a for a in arms if a != placer] + [placer], c, [spot], mating=[])
-            except StepFailure:
+            except StepFailure as e:
+                why[f"set_down:{e.reason}"] = why.get(f"set_down:{e.reason}", 0) + 1
                 continue
             self.record.event("hand_over", body=c.id, by=setter, to=placer, spot=pose_to_json(spot))
             self.progress(k - 1, total, "hand_over", f"step {k}: {setter} sets {c.id} down for {placer}")
@@ -422,6 +435,7 @@ class AssemblyRunner:
                 raise StepFailure("part_dropped", f"{c.id} was not seen after setting it down for {placer}")
             poses.update(now)
             return True
+        self.record.event("hand_over_failed", body=c.id, spots=len(spots), reasons=why)
         return False
 
     # -- the job --------------------------------------------------------------------------------------------------
