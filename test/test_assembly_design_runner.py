@@ -272,6 +272,10 @@ def test_the_insertion_search_finds_the_slot_a_biased_placement_misses(tmp_path,
     # the first leg searched the rings; leg 2 (same step) tried the first leg's correction first and went in
     assert searches[0]["tries"] > 1 and searches[1]["tries"] == 1
     assert searches[1]["offset_mm"] == searches[0]["offset_mm"]
+    assert [d["search_tries"] for d in parts] == [e["tries"] for e in searches]  # in the run record too
+    from m2s_ros.core.assembly.run_record import design_text
+
+    assert f"in at try {parts[0]['search_tries']} of the insertion search" in design_text(parts[:1])  # the report
 
 
 def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_worlds_error(tmp_path, meshes,

@@ -15,6 +15,8 @@ def design_text(entries: list[dict[str, Any]]) -> str:
         err = (f"{e['position_error_mm']:g} mm / {e.get('angle_error_deg', float('nan')):g} deg"
                if "position_error_mm" in e else "not measured")
         mark = {True: "", False: ", refused", None: ", not judged against the design"}[e.get("matches")]
+        if e.get("search_tries"):
+            mark += f", in at try {e['search_tries']} of the insertion search"
         out.append(f"{e.get('part')} {err} ({e.get('judge')}{mark})")
     return "; ".join(out)
 

@@ -546,6 +546,7 @@ class AssemblyRunner:
                               **({"offset_mm": [round(1e3 * float(v), 1) for v in found]} if found is not None else {}))
             if judged is None:
                 raise first
+            judged = {**judged, "search_tries": tries}
         return judged
 
     def _twin_at(self, c: Body, base: Body, T_world_base: np.ndarray, T_seen: np.ndarray) -> str | None:
@@ -572,7 +573,7 @@ class AssemblyRunner:
             entry["position_error_mm"] = round(1e3 * float(judged["position_error"]), 2)
         if judged.get("angle_error") is not None:
             entry["angle_error_deg"] = round(float(np.degrees(judged["angle_error"])), 2)
-        for key in ("slot", "sim_part", "sim_to"):
+        for key in ("slot", "sim_part", "sim_to", "search_tries"):
             if judged.get(key) is not None:
                 entry[key] = judged[key]
         self._step_design.append(entry)
