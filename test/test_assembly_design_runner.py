@@ -293,3 +293,38 @@ def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_
         runs.append(cell.tries)
     for a, b in zip(*runs):
         assert np.allclose(a, b)
+
+
+class TurnedBaseCell(DesignCell):
+    """Perception that, once legs stand in the seat, registers the seat turned a quarter about its axis (the old
+    model, two legs of three, fits two other adjacent legs too); it keeps what the runner says of where bodies are."""
+
+    TURN = make_pose(np.zeros(3), Rotation.from_euler("z", 90, degrees=True).as_quat())
+
+    def __init__(self, meshes, design):
+        super().__init__(meshes, design)
+        self.expected: dict[str, np.ndarray] = {}
+
+    def locate(self, bodies):
+        out = super().locate(bodies)
+        if len(self.bodies["p0"].parts) > 1 or any(c.startswith("fasten") for c in self.calls):
+            c = transform_points(out["p0"], self.meshes[0].centroid[None])[0]
+            out["p0"] = make_pose(c) @ self.TURN @ make_pose(-c) @ out["p0"]
+        return out
+
+    def expect(self, body_id, T):
+        self.expected[body_id] = T.copy()
+
+
+def test_a_grown_base_is_expected_where_the_world_says_it_is_not_where_its_old_model_was_seen(tmp_path, meshes,
+                                                                                                design):
+    cell = TurnedBaseCell(meshes, design)
+    r = _runner(tmp_path, cell, meshes)
+    r.run_step(r.steps[0], 3)
+    base = r.bodies["p0"]
+    assert sorted(base.parts) == [0, 1, 2] and "p0" in cell.expected
+    # the expected pose of the grown seat puts each of its legs where the world has it
+    for leg in (1, 2):
+        syms = design.parts[f"p{leg}"].symmetries
+        err = min(pose_error(cell.expected["p0"] @ base.offsets[leg] @ S, cell.world[f"p{leg}"])[0] for S in syms)
+        assert err < 1e-6, (leg, err)

@@ -182,7 +182,10 @@ class RosCellPort:
         return out
 
     def expect(self, body_id: str, T_world: np.ndarray) -> None:
+        """Where the body is now by what the cell did to it (set down, fastened): perception's hypothesis next time,
+        and the planning scene's pose until it is seen again."""
         self.expected[body_id] = T_world.copy()
+        self.poses[body_id] = T_world.copy()
 
     def estimate(self, step_index: int, image: Path, clouds: dict[str, np.ndarray],
                  equivalence: list[list[str]], bodies: dict[str, Any] | None = None

@@ -499,6 +499,11 @@ class AssemblyRunner:
             T_base = nearest_pose((judged["base_part_pose"] @ S @ invert(base.offsets[q])
                                    for S in self.base_variants(part)), T_world_base)
         self._merge(c, base, invert(T_base) @ achieved)
+        if expect:
+            # the grown base is where the world says its part is: the verification above registered its old model
+            # (without c) against the new shape and may have turned it by a symmetry of the old one (two legs of
+            # three); the step's next parts are planned around this pose
+            expect(base.id, T_base)
 
     def search_offsets(self) -> list[np.ndarray]:
         """World offsets (m) across the insertion axis (straight down): the offset an earlier part of this step went
