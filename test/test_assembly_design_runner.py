@@ -328,3 +328,23 @@ def test_a_grown_base_is_expected_where_the_world_says_it_is_not_where_its_old_m
         syms = design.parts[f"p{leg}"].symmetries
         err = min(pose_error(cell.expected["p0"] @ base.offsets[leg] @ S, cell.world[f"p{leg}"])[0] for S in syms)
         assert err < 1e-6, (leg, err)
+
+
+class BiasedSeatCell(SearchingCell):
+    """Perception that sees the seat 8 mm off in x (the legs where they are): every target of a step is 8 mm off
+    its slot, inside the capture range, and the world snaps each leg to its slot."""
+
+    def locate(self, bodies):
+        out = super().locate(bodies)
+        out["p0"] = make_pose((0.008, 0.0, 0.0)) @ out["p0"]
+        return out
+
+
+def test_a_part_seen_gone_in_off_its_target_starts_the_next_parts_search_there(tmp_path, meshes, design):
+    cell = BiasedSeatCell(meshes, design)
+    runner = _search_runner(tmp_path, cell, meshes, name="seen")
+    runner.run_step(runner.steps[0], 3)
+    # the first leg went in 8 mm from its target and was seen at its slot: the correction is that, across the axis
+    assert runner._step_correction is not None
+    assert runner._step_correction == pytest.approx([-0.008, 0.0, 0.0], abs=1e-6)
+    assert not cell.tries  # nothing needed a search

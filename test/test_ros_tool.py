@@ -137,3 +137,28 @@ def test_param_list_and_describe(sim):
     info = json.loads(r.stdout.strip().splitlines()[-1])
     assert info["name"] == "physics_hz" and info["value"] == 240.0 and info["type"] == "double"
     assert _m2s("param", "describe", "cell_sim", "no_such_param").returncode == 1
+
+
+def test_a_terminated_demo_stops_its_nodes(tmp_path):
+    """SIGTERM to `m2s-cell demo` (as `timeout` sends it) stops every node it started: none is left running."""
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN + 1)}
+    demo = subprocess.Popen([sys.executable, "-m", "m2s_ros.cli.cell", "demo", "--domain-id", str(DOMAIN + 1)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    logs = None
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = demo.stdout.readline()
+        if "cell up" in line:
+            logs = line.split("logs: ")[-1].rstrip(")\n")
+            break
+        if demo.poll() is not None:
+            break
+    assert logs, "the demo's cell did not come up"
+    from pathlib import Path
+
+    pids = json.loads((Path(logs) / "cell.json").read_text())["nodes"].values()
+    demo.send_signal(signal.SIGTERM)
+    assert demo.wait(timeout=60) == 130
+    time.sleep(1.0)
+    alive = [p for p in pids if Path(f"/proc/{p}").exists() and "zombie" not in Path(f"/proc/{p}/status").read_text()]
+    assert not alive, f"nodes left running: {alive}"

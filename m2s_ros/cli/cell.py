@@ -90,6 +90,11 @@ def cmd_down(a: argparse.Namespace) -> int:
 def cmd_demo(a: argparse.Namespace) -> int:
     from m2s_ros.cli.demo import run_demo
 
+    def on_sigterm(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # as Ctrl-C: the cell's context stops every node (SIGTERM alone left them running)
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+
     result = run_demo(config=a.config, domain_id=_domain(a.domain_id) if a.domain_id is not None else None,
                       job=a.job, quiet=a.json)
     if a.json:
@@ -127,7 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.cmd == "up":
         logging.getLogger("m2s_ros.orchestrator").setLevel(logging.INFO)
-    return int(a.fn(a) or 0)
+    try:
+        return int(a.fn(a) or 0)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM during a demo: the nodes were stopped on the way out
+        print("m2s-cell: interrupted; the cell is stopped", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -155,7 +155,7 @@ class AssemblyRunner:
         self.ended = False
         # the insertion search (a port with `reinsert`): offsets across the insertion axis, 0: no search
         self.search_step, self.search_rings = float(search_step), int(search_rings)
-        self._step_correction: np.ndarray | None = None  # the offset an earlier part of this step went in at
+        self._step_correction: np.ndarray | None = None  # what an earlier part of this step needed to go in
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -490,6 +490,15 @@ class AssemblyRunner:
             # perception cannot tell identical parts apart: what it called c is c's twin, already in the base, where
             # the twin was fastened; the world's verdict on c stands
             self.record.event("verify_twin", step=k, part=c.id, seen_as=twin, error_mm=round(dp * 1000, 1))
+        elif len(c.parts) == 1 and not judged.get("search_tries") and self.search_step > 0:
+            # in at the first try, but seen some mm from its target: the step's next parts share that error (the
+            # base's pose, the drawing's), so their search starts there
+            p = c.parts[0]
+            seen = nearest_pose((now[c.id] @ S for S in self.symmetries(c)), target)
+            delta = self._centre(p, seen) - self._centre(p, target)
+            delta[2] = 0.0
+            if np.linalg.norm(delta) > 0.003:
+                self._step_correction = delta
         # fastened at its design pose relative to the base where the world says the base then was (pressing may
         # have moved it): its part q's mesh frame in the symmetric variant perception registered the base in
         T_base = T_world_base
@@ -506,8 +515,9 @@ class AssemblyRunner:
             expect(base.id, T_base)
 
     def search_offsets(self) -> list[np.ndarray]:
-        """World offsets (m) across the insertion axis (straight down): the offset an earlier part of this step went
-        in at first, then rings of 6, 12, ... points `search_step` apart. The world's measured error never steers it."""
+        """World offsets (m) across the insertion axis (straight down): first what an earlier part of this step needed
+        (the offset it went in at, or where it was seen gone in less its target), then rings of 6, 12, ... points
+        `search_step` apart. The world's measured error never steers it."""
         out = []
         if self._step_correction is not None:
             out.append(self._step_correction)
