@@ -54,6 +54,8 @@ PARAMS = (
     ParamSpec("look_in_hand", True, "after each lift, look for the held part with the camera (/perception/locate) "
               "and plan its place from where it sits in the hand: the grasp moves it and perception had it a few mm "
               "off; not seen or not confirmed: the planned grasp is kept", live=True),
+    ParamSpec("in_hand_max_shift", 0.008, "m: a part seen in the hand further than this from where the pick put it "
+              "is not believed (the planned grasp is kept)", range=(0.001, 0.05), live=True),
     ParamSpec("insertion_search_step", 0.007, "m between the tries of the insertion search: a part the world does "
               "not take is backed off and inserted again at offsets across the insertion axis (rings of 6, 12, ...), "
               "as a compliant insertion finds its hole; only the world's yes or no is used. 0: no search",
@@ -276,6 +278,11 @@ class RosCellPort:
         fields = {k: rep[k] for k in ("shift_mm", "angle_deg", "n_points", "fitness") if k in rep}
         if not rep.get("found"):
             self.record.event("in_hand_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
+            return
+        if float(rep.get("shift_mm", 0.0)) > 1e3 * self.node.in_hand_max_shift:
+            # 33 of 34 looks in session 8 moved the grasp 0.3-5 mm; the 11-15 mm ones (sessions 7-8) were a stale frame
+            # or a wrong fit, and a place planned from them pressed the part on askew (a leg 30 deg off)
+            self.record.event("in_hand_not_believed", body=body.id, arm=arm, **fields)
             return
         self.seen_in_hand[body.id] = pose_from_json(rep["pose"])
         self.record.event("seen_in_hand", body=body.id, arm=arm, **fields)
@@ -588,7 +595,7 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
-        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff"):
+        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift"):
             if name in values:
                 setattr(self, name, values[name])
 
