@@ -348,3 +348,30 @@ def test_a_part_seen_gone_in_off_its_target_starts_the_next_parts_search_there(t
     assert runner._step_correction is not None
     assert runner._step_correction == pytest.approx([-0.008, 0.0, 0.0], abs=1e-6)
     assert not cell.tries  # nothing needed a search
+
+
+class SlippingCell(DesignCell):
+    """The first pick of `slips` lets the part slip: the port sets it down 3 cm from where it lay and says so."""
+
+    def __init__(self, meshes, design, slips="p1", times=1):
+        super().__init__(meshes, design)
+        self.slips, self.left = slips, times
+
+    def pick(self, arm, body):
+        super().pick(arm, body)
+        if body.id == self.slips and self.left > 0:
+            self.left -= 1
+            self.world[body.id] = make_pose((0.03, 0.0, 0.0)) @ self.world[body.id]
+            raise StepFailure("grasp_slipped", f"{body.id} slipped in {arm}'s hand")
+
+
+def test_a_part_that_slipped_in_the_hand_is_seen_again_and_picked_again(tmp_path, meshes, design):
+    cell = SlippingCell(meshes, design)
+    summary = _runner(tmp_path, cell, meshes, name="slip").run()
+    assert summary["steps_done"] == 3 and summary["matches_design"] is True
+    assert sum(c.startswith("pick") and c.endswith(" p1") for c in cell.calls) == 2  # picked again
+    events = [json.loads(line) for line in (tmp_path / "slip" / "events.jsonl").read_text().splitlines()]
+    assert [e["body"] for e in events if e["event"] == "regrasp"] == ["p1"]
+    # twice in a row: the step fails with the reason
+    twice = _runner(tmp_path, SlippingCell(meshes, design, times=2), meshes, name="twice").run()
+    assert twice["steps_done"] == 0 and twice["failed"]["reason"].startswith("grasp_slipped")

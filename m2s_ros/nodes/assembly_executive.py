@@ -55,7 +55,8 @@ PARAMS = (
               "and plan its place from where it sits in the hand: the grasp moves it and perception had it a few mm "
               "off; not seen or not confirmed: the planned grasp is kept", live=True),
     ParamSpec("in_hand_max_shift", 0.008, "m: a part seen in the hand further than this from where the pick put it "
-              "is not believed (the planned grasp is kept)", range=(0.001, 0.05), live=True),
+              "has slipped: it is set back down where it lay and picked again (once)", range=(0.001, 0.05),
+              live=True),
     ParamSpec("insertion_search_step", 0.007, "m between the tries of the insertion search: a part the world does "
               "not take is backed off and inserted again at offsets across the insertion axis (rings of 6, 12, ...), "
               "as a compliant insertion finds its hole; only the world's yes or no is used. 0: no search",
@@ -265,11 +266,45 @@ class RosCellPort:
         self._execute(arm, self._trajectory(plan, "lift"))
         self.node.object_in_tool[arm] = plan["object_in_tool"]
         self.seen_in_hand.pop(body.id, None)
+        lay = self.poses.get(body.id)
+        if not self.hardware:
+            self.node.sim_part_poses(timeout=5.0)  # the gripper's sense of holding something (the sim's held_by)
+            if self.node.held_by_arm.get(arm) is None:
+                self._let_go(arm)
+                raise StepFailure("grasp_slipped", f"{arm} lifted nothing: {body.id} slipped out of the grasp")
         if self.node.look_in_hand and plan.get("held_pose"):
-            self._look_in_hand(arm, body, plan["held_pose"])
+            slipped = self._look_in_hand(arm, body, plan["held_pose"])
+            if slipped is not None and lay is not None:
+                self._set_back(arm, body, lay, slipped)
+                raise StepFailure("grasp_slipped", f"{body.id} sits in {arm}'s hand far from where the pick put it; "
+                                                   "set back down where it lay")
 
-    def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any]) -> None:
-        """Where the lifted part sits in the hand, as the camera sees it; the place is then planned from that."""
+    def _let_go(self, arm: str) -> None:
+        """Open the hand and back out of the way (nothing, or nothing worth keeping, is held)."""
+        self._gripper(arm, False)
+        self.held.pop(arm, None)
+        self.clear_view([arm])
+
+    def _set_back(self, arm: str, body: Body, T_lay: np.ndarray, seen: np.ndarray) -> None:
+        """Put a part held askew back where it lay (planned with the grasp as seen), let go, back out."""
+        req = {"arm": arm, "target_pose": pose_to_json(T_lay), "mating": [], "seen_pose": pose_to_json(seen)}
+        obj = self.node.object_in_tool.get(arm)
+        req.update({"object_in_tool": obj} if obj and obj["part"] == body.id else {"part": body.id})
+        try:
+            plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
+        except JsonServiceError:
+            self._let_go(arm)  # no way down found: dropped from the lift height (a few cm onto the table)
+            return
+        self._execute(arm, self._trajectory(plan, "carry"))
+        self._execute(arm, self._trajectory(plan, "insert"))
+        self._gripper(arm, False)
+        self.held.pop(arm, None)
+        self._execute(arm, self._trajectory(plan, "retreat"))
+        self.clear_view([arm])
+
+    def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any]) -> np.ndarray | None:
+        """Where the lifted part sits in the hand, as the camera sees it; the place is then planned from that.
+        Returns the seen pose when it is too far from the planned one to be held that way (else None)."""
         try:
             rep = self._json("/perception/locate", {"body": body.id, "prior": held_pose}, timeout=30.0)
         except JsonServiceError as e:
@@ -280,12 +315,13 @@ class RosCellPort:
             self.record.event("in_hand_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
             return
         if float(rep.get("shift_mm", 0.0)) > 1e3 * self.node.in_hand_max_shift:
-            # 33 of 34 looks in session 8 moved the grasp 0.3-5 mm; the 11-15 mm ones (sessions 7-8) were a stale frame
-            # or a wrong fit, and a place planned from them pressed the part on askew (a leg 30 deg off)
-            self.record.event("in_hand_not_believed", body=body.id, arm=arm, **fields)
-            return
+            # 33 of 35 looks in session 8 moved the grasp 0.3-5 mm; after a 15 mm one a leg was pressed on 30 deg
+            # askew, after a 28 mm one it fell: held like that it is set back down and taken again
+            self.record.event("in_hand_slipped", body=body.id, arm=arm, **fields)
+            return pose_from_json(rep["pose"])
         self.seen_in_hand[body.id] = pose_from_json(rep["pose"])
         self.record.event("seen_in_hand", body=body.id, arm=arm, **fields)
+        return None
 
     def place(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
         self.node.publish_targets({body.id: T_world_target})

@@ -681,6 +681,26 @@ class AssemblyRunner:
         return [{"index": r.get("index"), "status": r.get("status"), "matches_design": r.get("matches_design"),
                  "parts": r.get("design", [])} for r in sorted(self.results, key=lambda r: r.get("index", 0))]
 
+    def _plan_transfer(self, k: int, total: int, c: Body, base: Body, target: np.ndarray,
+                       poses: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
+        """(arm, target variant) for moving `c` from where it lies to `target` (any symmetric variant of it)."""
+        arms = self.arm_preference(c, poses[c.id])
+        # any symmetric equivalent of the target is the same result; the arm may take the one it can reach
+        variants = [target @ S for S in self.symmetries(c)]
+        # a port that can plan ahead picks the arm whose pick *and* place are feasible (grasps fix the hold)
+        plan_transfer = getattr(self.port, "plan_transfer", None)
+        if not plan_transfer:
+            return arms[0], target
+        try:
+            return plan_transfer(arms, c, variants, mating=[base.id])
+        except StepFailure as e:
+            # one arm may reach the part and the other its slot (or none its slot from where the part lies and
+            # holds it: no_ik): set it down where both can
+            if e.reason not in ("no_path", "no_grasp", "no_ik") or not self._hand_over(
+                    k, total, c, arms, variants, base, poses):
+                raise
+            return plan_transfer(arms, c, variants, mating=[base.id])
+
     def run_step(self, step: StepSpec, total: int) -> None:
         k = step.index
         self._step_correction = None
@@ -703,26 +723,24 @@ class AssemblyRunner:
         for c in movers:
             self._sane_target(c, targets[c.id], poses[base.id])
         for c in movers:
-            self._check_cancel()
-            arms = self.arm_preference(c, poses[c.id])
-            # any symmetric equivalent of the target is the same result; the arm may take the one it can reach
-            variants = [targets[c.id] @ S for S in self.symmetries(c)]
-            # a port that can plan ahead picks the arm whose pick *and* place are feasible (grasps fix the hold)
-            plan_transfer = getattr(self.port, "plan_transfer", None)
-            if plan_transfer:
+            target = targets[c.id]
+            for attempt in (0, 1):
+                self._check_cancel()
+                arm, targets[c.id] = self._plan_transfer(k, total, c, base, target, poses)
+                self.progress(k - 1, total, "pick", f"step {k}: {arm} picks {c.id}")
                 try:
-                    arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
+                    self.port.pick(arm, c)
+                    break
                 except StepFailure as e:
-                    # one arm may reach the part and the other its slot (or none its slot from where the part lies
-                    # and holds it: no_ik): set it down where both can
-                    if e.reason not in ("no_path", "no_grasp", "no_ik") or not self._hand_over(
-                            k, total, c, arms, variants, base, poses):
+                    # the part slipped in the hand, or fell: it was set down (or lies where it fell); seen again
+                    # and taken again, once
+                    if e.reason != "grasp_slipped" or attempt:
                         raise
-                    arm, targets[c.id] = plan_transfer(arms, c, variants, mating=[base.id])
-            else:
-                arm = arms[0]
-            self.progress(k - 1, total, "pick", f"step {k}: {arm} picks {c.id}")
-            self.port.pick(arm, c)
+                    self.record.event("regrasp", step=k, body=c.id, arm=arm, reason=e.message)
+                    now = self.port.locate(list(self.bodies.values()))
+                    if c.id not in now:
+                        raise StepFailure("part_dropped", f"{c.id} was not seen after it slipped") from e
+                    poses.update(now)
             self._check_cancel()
             self.progress(k - 1, total, "place", f"step {k}: {arm} places {c.id}")
             self.port.place(arm, c, targets[c.id])
