@@ -126,3 +126,17 @@ def test_boards_stand_in_the_rack_on_their_side_of_the_item(cell):
                 == pytest.approx(0.0, abs=2e-3)  # standing on the rack's plate
             if abs(goal[0]) > 0.05:
                 assert np.sign(here[0]) == np.sign(goal[0]), (seed, pid)
+
+
+def test_sticks_are_laid_out_lying_never_on_their_end():
+    """A leg on its end is a stable pose that the layout may draw; no top-down grasp takes it, so sticks lie."""
+    from m2s_ros.core.furniture.generator import demo_stool
+    from m2s_ros.core.sim.layout import _stands_on_end
+
+    item = demo_stool()
+    cell = CellConfig.load()
+    meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
+    layout = random_layout(meshes, cell, seed=103, base_part="p0")  # it drew p4 standing before
+    for pid in ("p1", "p2", "p3", "p4"):
+        assert not _stands_on_end(meshes[pid], layout[pid]), pid
+        assert np.ptp(transform_points(layout[pid], meshes[pid].vertices)[:, 2]) < 0.05

@@ -46,6 +46,16 @@ def _stable_poses(mesh: trimesh.Trimesh, n: int = 8) -> tuple[np.ndarray, np.nda
     return T[None], np.ones(1)
 
 
+def _stands_on_end(mesh: trimesh.Trimesh, T: np.ndarray, ratio: float = 3.0) -> bool:
+    """A stick (longest extent over `ratio` times the middle one) whose long axis `T` turns upright: parts are laid
+    out lying, as the top-down stick grasp needs (a leg on its end is a rarely drawn stable pose, and no arm took it)."""
+    ext = np.sort(np.ptp(np.asarray(mesh.vertices), axis=0))
+    if ext[2] < ratio * ext[1]:
+        return False
+    pts = transform_points(T, np.asarray(mesh.vertices))
+    return bool(np.ptp(pts[:, 2]) > 0.7 * ext[2])
+
+
 def reachable_region(cell: CellConfig, margin: float = 0.05, reach: float = 0.68, min_dist: float = 0.2
                      ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """(lo_xy, hi_xy, reach, min_dist): the loose-parts area (config `cell.layout.loose_area`, else the table less
@@ -249,6 +259,8 @@ def random_layout(
             # the band both arms reach is narrow; late tries accept one arm's reach rather than fail the layout
             both = attempt < (3 * max_tries) // 4
             T0 = T_stable[rng.choice(len(T_stable), p=prob)]
+            if _stands_on_end(mesh, T0):
+                T0 = next((Ts for Ts in T_stable if not _stands_on_end(mesh, Ts)), T0)
             T = _rot_z(rng.uniform(-np.pi, np.pi)) @ T0
             pts = transform_points(T, verts)
             centre = (pts[:, :2].min(axis=0) + pts[:, :2].max(axis=0)) / 2
