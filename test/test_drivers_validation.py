@@ -162,3 +162,20 @@ def test_sample_hits_points_and_is_smooth():
     assert np.all(dq_end == 0)
     qs = np.array([sample(t, s)[0] for s in np.linspace(0, 1, 201)])
     assert np.max(np.abs(np.diff(qs, axis=0))) < 0.01  # no jumps
+
+
+def test_a_point_the_planner_accepts_at_a_limit_is_accepted_by_the_driver():
+    """The planner and the driver share one tolerance: an arm holding still 0.5 urad past a limit (spline round-off)
+    is accepted; 0.1 rad past it is not."""
+    from m2s_ros.core.cell_config import POSITION_LIMIT_TOL
+
+    q = HOME.copy()
+    q[2] = LIM.lower[2] - 0.5 * POSITION_LIMIT_TOL
+    d = good_json()
+    for k, p in enumerate(d["points"]):
+        p["positions"], p["velocities"] = q.tolist(), [0.0] * 6
+    check(d, current=q)
+    q[2] = LIM.lower[2] - 0.1
+    for p in d["points"]:
+        p["positions"] = q.tolist()
+    assert rejected(d, current=q).code == "position_limit"

@@ -100,6 +100,12 @@ class CameraConfig:
         return T
 
 
+# rad a trajectory point may lie past a joint limit: round-off of the planner's splines. The planner checks its
+# trajectories with it and the driver accepts them with it (one number: a planned point at -3.9270001 of -3.927 was
+# refused by a driver stricter than the planner)
+POSITION_LIMIT_TOL = 1e-6
+
+
 @dataclass(frozen=True)
 class Limits:
     lower: np.ndarray

@@ -11,7 +11,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from m2s_ros.core.cell_config import Limits
+from m2s_ros.core.cell_config import POSITION_LIMIT_TOL, Limits
 
 # Relative slack on velocity/acceleration limits: time parameterisers land exactly on the limit.
 LIMIT_SLACK = 1e-3
@@ -161,7 +161,7 @@ def validate_trajectory(
             "time_order", f"point {i}: time_from_start {T[i]:.4f} s does not increase (previous {T[i - 1]:.4f} s)"
         )
     lo, hi = limits.lower, limits.upper
-    bad = np.argwhere((P < lo - 1e-9) | (P > hi + 1e-9))
+    bad = np.argwhere((P < lo - POSITION_LIMIT_TOL) | (P > hi + POSITION_LIMIT_TOL))
     if len(bad):
         i, j = (int(v) for v in bad[0])
         raise TrajectoryRejected(

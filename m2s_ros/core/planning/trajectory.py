@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from m2s_ros.core.cell_config import Limits
+from m2s_ros.core.cell_config import POSITION_LIMIT_TOL, Limits
 
 log = logging.getLogger(__name__)
 _toppra_quiet = False
@@ -207,7 +207,7 @@ def check_limits(traj: Trajectory, limits: Limits, *, tol: float = 1e-3, check_j
         return ["non-finite values"]
     if np.any(np.diff(traj.t) <= 0):
         bad.append("time_from_start not increasing")
-    if np.any(traj.q < lo - 1e-6) or np.any(traj.q > hi + 1e-6):
+    if np.any(traj.q < lo - POSITION_LIMIT_TOL) or np.any(traj.q > hi + POSITION_LIMIT_TOL):
         bad.append("position outside limits")
     vr = np.max(np.abs(traj.qd) / np.asarray(limits.velocity)) if len(traj.t) else 0.0
     ar = np.max(np.abs(traj.qdd) / np.asarray(limits.acceleration)) if len(traj.t) else 0.0
