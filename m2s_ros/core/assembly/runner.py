@@ -509,10 +509,11 @@ class AssemblyRunner:
                                    for S in self.base_variants(part)), T_world_base)
         self._merge(c, base, invert(T_base) @ achieved)
         if expect:
-            # the grown base is where the world says its part is: the verification above registered its old model
-            # (without c) against the new shape and may have turned it by a symmetry of the old one (two legs of
-            # three); the step's next parts are planned around this pose
-            expect(base.id, T_base)
+            # the grown base lies where it lay at the step's start, in the symmetric variant its new members were
+            # merged in: the verification above registered its old model (without c) against the new shape and may
+            # have turned it by a symmetry of the old one (two legs of three). Not T_base: that is the base pushed
+            # (and tilted) by the pressing, before the clamp sprang back
+            expect(base.id, T_world_base)
 
     def search_offsets(self) -> list[np.ndarray]:
         """World offsets (m) across the insertion axis (straight down): first what an earlier part of this step needed
