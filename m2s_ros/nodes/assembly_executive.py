@@ -207,6 +207,10 @@ class RosCellPort:
             rep = self._json("/pose_estimator/estimate", req, timeout=300.0)  # drawing search: 5-20 s/step
         except JsonServiceError as e:
             raise StepFailure("estimate_failed", f"{e.code}: {e.message}") from e
+        # what the estimator was asked and answered, in the run record: a step's poses can be replayed offline
+        dump = self.record.path(f"steps/estimate_step_{step_index}.json")
+        dump.parent.mkdir(parents=True, exist_ok=True)
+        dump.write_text(json.dumps({"request": req, "reply": rep}))
         return {c["id"]: (pose_from_json(c["T_cam_canon"]), pose_from_json(c["T_mesh_canon"]),
                           float(c.get("confidence", float("nan")))) for c in rep["components"]}
 
