@@ -204,3 +204,33 @@ def test_copies_a_symmetry_maps_onto_each_other_are_made_to_agree(step1) -> None
     rel = lambda tt, k: tt[k] - tt[0]  # noqa: E731
     assert np.linalg.norm(rel(out["t"], 1) - rel(t, 1)) < 0.004
     assert np.linalg.norm(rel(out["t"], 2) - rel(t, 2)) < 0.004
+
+
+def test_a_weakly_confirmed_answer_is_searched_again_from_jittered_clouds_and_the_better_kept():
+    """The restart policy of the drawing search (its inner search replaced by a scripted one): below restart_below
+    it starts again from clouds jittered by restart_jitter, at most `restarts` times, and keeps the answer whose
+    weakest component the drawing confirms best; a confirmed first answer is not searched again."""
+    from m2s_ros.core.model.drawing import DrawingPoseEstimator
+    from m2s_ros.core.model.inference import ComponentPose
+
+    class Scripted(DrawingPoseEstimator):
+        def __init__(self, confidences, **kw):
+            super().__init__(network=None, **kw)
+            self.script, self.inputs = list(confidences), []
+
+        def _estimate_once(self, image, clouds, equiv=None, meshes=None):
+            self.inputs.append([np.asarray(c).copy() for c in clouds])
+            conf = self.script.pop(0)
+            return [ComponentPose(np.eye(4), np.eye(4), confidence=c) for c in conf]
+
+    clouds = [np.random.default_rng(0).normal(size=(50, 3))]
+    img = np.zeros((64, 64), np.uint8)
+    est = Scripted([[0.5], [0.95], [0.99]], restarts=2, restart_below=0.9, restart_jitter=1e-4)
+    out = est.estimate(img, clouds)
+    assert out[0].confidence == 0.95 and len(est.inputs) == 2  # stopped once confirmed
+    shift = np.abs(est.inputs[1][0] - clouds[0])
+    assert 0 < shift.max() < 1e-3 and np.array_equal(est.inputs[0][0], clouds[0])
+    est = Scripted([[0.6], [0.4], [0.5]], restarts=2)
+    assert est.estimate(img, clouds)[0].confidence == 0.6 and len(est.inputs) == 3  # the best of three
+    est = Scripted([[0.97]])
+    assert est.estimate(img, clouds)[0].confidence == 0.97 and len(est.inputs) == 1

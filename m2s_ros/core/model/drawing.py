@@ -381,9 +381,14 @@ class DrawingPoseEstimator:
     """Hypotheses (network + discrete search), render-and-compare scoring, refinement, depth from contacts."""
 
     def __init__(self, network: PoseEstimator | None = None, *, search: bool = True, seed: int = 0,
-                 work_size: int = 96, n_scales: int = 28, refine_iters: int = len(REFINE_GATES)):
+                 work_size: int = 96, n_scales: int = 28, refine_iters: int = len(REFINE_GATES),
+                 restarts: int = 2, restart_below: float = 0.9, restart_jitter: float = 1e-4):
         self.network = network
         self.search = search
+        # multi-start: the search is not convex, and a 10 um change of a cloud can turn a 0.92 answer into a 0.51
+        # one (the main job's step 2); below `restart_below` it starts again from jittered clouds and keeps the answer
+        # whose weakest component the drawing confirms best
+        self.restarts, self.restart_below, self.restart_jitter = restarts, restart_below, restart_jitter
         self.method = "ours" if network is not None else "search"
         self.seed = seed
         self.work_size = work_size
@@ -436,6 +441,20 @@ class DrawingPoseEstimator:
     # -- main
     def estimate(self, image: np.ndarray, clouds: Sequence[np.ndarray], equiv: Sequence[int] | None = None,
                  meshes: Sequence[Sequence[trimesh.Trimesh]] | None = None) -> list[ComponentPose]:
+        """Poses of the components in the drawing's camera frame, each with the drawing's confidence."""
+        best = self._estimate_once(image, clouds, equiv, meshes)
+        rng = np.random.default_rng(self.seed)
+        for _ in range(self.restarts):
+            if min(p.confidence for p in best) >= self.restart_below:
+                break
+            jittered = [np.asarray(c, float) + rng.normal(0.0, self.restart_jitter, np.shape(c)) for c in clouds]
+            again = self._estimate_once(image, jittered, equiv, meshes)
+            if min(p.confidence for p in again) > min(p.confidence for p in best):
+                best = again
+        return best
+
+    def _estimate_once(self, image: np.ndarray, clouds: Sequence[np.ndarray], equiv: Sequence[int] | None = None,
+                       meshes: Sequence[Sequence[trimesh.Trimesh]] | None = None) -> list[ComponentPose]:
         PoseEstimator._check_inputs(image, clouds, equiv)
         comps = self._components(clouds, equiv, meshes)
         drawing = Drawing.from_image(image)
