@@ -18,7 +18,8 @@ from m2s_ros.core.cell_config import Limits
 from m2s_ros.core.drivers.base import (ArmDriverBackend, BackendStatus, DriverError, DriverState, ErrorCode,
                                        JointReading)
 
-STATE_TIMEOUT_S = 0.5  # no sim state for this long: the link is reported lost
+STATE_TIMEOUT_S = 1.0  # no sim state for this long: the link is reported lost (0.5 s was passed by a sim stalled
+# under a loaded 2-core test run, and an arm aborted mid-trajectory; the sim publishes at 60 Hz)
 
 
 def sim_topics(arm: str) -> dict[str, str]:
