@@ -274,7 +274,8 @@ class RosCellPort:
         if not self.hardware:
             self.node.sim_part_poses(timeout=5.0)  # the gripper's sense of holding something (the sim's held_by)
             if self.node.held_by_arm.get(arm) is None:
-                self._let_go(arm)
+                self.retreat.pop(arm, None)
+                self.release(arm)  # open, out of the camera's way
                 raise StepFailure("grasp_slipped", f"{arm} lifted nothing: {body.id} slipped out of the grasp")
         if self.node.look_in_hand and plan.get("held_pose"):
             slipped = self._look_in_hand(arm, body, plan["held_pose"])
@@ -283,12 +284,6 @@ class RosCellPort:
                 raise StepFailure("grasp_slipped", f"{body.id} sits in {arm}'s hand far from where the pick put it; "
                                                    "set back down where it lay")
 
-    def _let_go(self, arm: str) -> None:
-        """Open the hand and back out of the way (nothing, or nothing worth keeping, is held)."""
-        self._gripper(arm, False)
-        self.held.pop(arm, None)
-        self.clear_view([arm])
-
     def _set_back(self, arm: str, body: Body, T_lay: np.ndarray, seen: np.ndarray) -> None:
         """Put a part held askew back where it lay (planned with the grasp as seen), let go, back out."""
         req = {"arm": arm, "target_pose": pose_to_json(T_lay), "mating": [], "seen_pose": pose_to_json(seen)}
@@ -296,15 +291,14 @@ class RosCellPort:
         req.update({"object_in_tool": obj} if obj and obj["part"] == body.id else {"part": body.id})
         try:
             plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
-        except JsonServiceError:
-            self._let_go(arm)  # no way down found: dropped from the lift height (a few cm onto the table)
+        except JsonServiceError:  # no way down found: dropped from the lift height (a few cm onto the table)
+            self.retreat.pop(arm, None)
+            self.release(arm)
             return
         self._execute(arm, self._trajectory(plan, "carry"))
         self._execute(arm, self._trajectory(plan, "insert"))
-        self._gripper(arm, False)
-        self.held.pop(arm, None)
-        self._execute(arm, self._trajectory(plan, "retreat"))
-        self.clear_view([arm])
+        self.retreat[arm] = self._trajectory(plan, "retreat")
+        self.release(arm)
 
     def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any]) -> np.ndarray | None:
         """Where the lifted part sits in the hand, as the camera sees it; the place is then planned from that.
