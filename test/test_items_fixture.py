@@ -173,3 +173,27 @@ def test_fixed_items_have_the_real_sizes(items):
     assert items["sundvik"].parts_ct == 6 and items["knagglig"].parts_ct == 7 and items["variera"].parts_ct == 3
     with pytest.raises(ValueError):
         generator.generate_item("variera", 1)
+
+
+@pytest.mark.parametrize("rise, snapped", [(0.0, True), (0.033, True), (0.1, False)])
+def test_a_board_registered_up_its_own_plane_is_set_on_the_rack_plate(cell, items, rise, snapped):
+    """Registration of a board seen face-on slides up its plane (the fins hide its bottom edge; the shelf job's side
+    was registered 33 mm high and the gripper closed above it). Standing in a slot it rests on the plate."""
+    from m2s_ros.core.mesh import sample_surface
+    from m2s_ros.core.perception.fixtures import slots_of_cell, snap_to_slot
+
+    side = items["variera"].meshes[1]
+    slot = slots_of_cell(cell)[0]
+    T_true = board_in_rack(side, slot.T_world_slot, upright_rotations(side)[0])
+    pts = sample_surface(side, 3000, seed=0)[0]
+    seen = transform_points(T_true, pts)
+    seen = seen[seen[:, 2] > slot.T_world_slot[2, 3] + 0.04]  # above the fins
+    T_reg = T_true.copy()
+    T_reg[2, 3] += rise
+    T = snap_to_slot(T_reg, pts, seen, slots_of_cell(cell))
+    if not snapped:
+        assert T is None
+        return
+    assert T is not None
+    err = transform_points(T, pts) - transform_points(T_true, pts)
+    assert np.abs(err).max() < 1e-3

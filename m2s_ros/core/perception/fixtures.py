@@ -55,10 +55,12 @@ _CUBE = _cube_rotations()
 
 
 def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.ndarray, slots: tuple[Slot, ...],
-                 max_tilt_deg: float = 15.0, max_shift: float = 0.03) -> np.ndarray | None:
+                 max_tilt_deg: float = 15.0, max_shift: float = 0.03, max_rise: float = 0.06) -> np.ndarray | None:
     """The board's pose as its slot holds it, or None when the registered pose is not a board standing in a slot
     (then the registration stands). `body_points`: the model's surface in the body frame; `seen`: the cluster's
-    world points explained by this detection."""
+    world points explained by this detection. Across the slot and along it the registration may be `max_shift` off;
+    upwards `max_rise`: a board face-on slides up its own plane (the fins hide its bottom edge), and a board whose
+    footprint is in the slot stands on the plate."""
     from m2s_ros.core.planning.grasps import box_shape
 
     _, B, ext, _ = box_shape(body_points)  # the board's box axes (longest, middle, thinnest) in the body frame
@@ -76,7 +78,8 @@ def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.nda
         tilt = np.degrees(np.arccos(np.clip((np.trace(C.T @ R) - 1) / 2, -1, 1)))
         if tilt > max_tilt_deg or abs(C[1, 2]) < 0.5 or abs(C[2, 1]) < 0.5:
             continue
-        if abs(float(np.median(local[:, 1]))) > slot.width / 2 + max_shift or abs(local[:, 2].min()) > max_shift:
+        if abs(float(np.median(local[:, 1]))) > slot.width / 2 + max_shift or not (
+                -max_shift <= local[:, 2].min() <= max_rise):
             continue
         if np.any(np.abs(local[:, 0]) > slot.length / 2 + 0.1):
             continue
@@ -93,7 +96,8 @@ def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.nda
                 x = (sx0 + sx1) / 2
         T_new[:3, 3] = [x - (lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, 0.0005 - lo[2]]
         T = slot.T_world_slot @ T_new
-        shift = np.linalg.norm(transform_points(T, body_points).mean(0) - pts.mean(0))
+        d = transform_points(T, body_points).mean(0) - pts.mean(0)
+        shift = np.linalg.norm(d[:2])  # the drop onto the plate is bounded above
         if shift > max_shift:
             log.debug("slot snap would move a board %.0f mm: registration kept", shift * 1e3)
             continue
