@@ -336,3 +336,13 @@ def test_a_part_one_arm_reaches_is_handed_to_the_arm_that_reaches_its_slot(tmp_p
     set_down = transform_points(make_pose(spot, hand[0]["spot"]["orientation"]), meshes[1].centroid[None])[0]
     assert -0.1 < set_down[0] < 0.1 and abs(set_down[1]) <= 0.4  # where both reach, on the table
     assert set_down[0] < 0.1 - 0.02  # clear of the seat (x from 0.1)
+
+
+def test_bodies_merged_into_a_subassembly_are_no_bodies_of_their_own():
+    """The box's slats touch the end panels fastened to its bottom: a port that kept the panels as bodies beside the
+    grown base put them in the planning scene twice, and every slat target was in collision with them."""
+    from m2s_ros.core.assembly.runner import Body, absorbed
+
+    grown, end_a, end_b, slat = Body("p0", [0, 1, 2]), Body("p1", [1]), Body("p2", [2]), Body("p3", [3])
+    assert absorbed([grown, end_a, end_b, slat]) == {"p1", "p2"}
+    assert absorbed([Body("p0", [0]), end_a, slat]) == set()

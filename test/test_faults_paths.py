@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from m2s_ros.core.paths import PathGuard, PathRefused, default_read_roots
+from m2s_ros.core.paths import REPO_ROOT, PathGuard, PathRefused, default_read_roots
 
 
 @pytest.fixture()
@@ -88,6 +88,15 @@ def test_params_replace_or_extend_the_defaults(tmp_path):
     assert g2.write_roots == ((tmp_path / "w").resolve(),) and g2.max_read_bytes == 2**20
     g3 = g2.with_read_roots(tmp_path / "y")
     assert (tmp_path / "y").resolve() in g3.read_roots
+
+
+def test_by_default_writes_go_only_under_the_run_root_and_the_system_temp_folder_is_no_root():
+    g = PathGuard.from_params({})
+    assert g.write_roots == ((REPO_ROOT / "runs").resolve(),)
+    e = _refused(g.check_write, "/tmp/m2s_snapshot.png", suffixes=(".png",))
+    assert e.code == "path_refused" and "runs" in str(e)
+    assert not g.is_readable("/tmp")
+    assert g.check_write(REPO_ROOT / "runs" / "x" / "a.png", suffixes=(".png",))
 
 
 def test_missing_ok_leaves_not_found_to_the_caller(tree):

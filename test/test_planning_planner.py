@@ -140,6 +140,27 @@ def test_insertion_contact_only_with_mating_parts(planner):
     assert ok.ok, (ok.reason, ok.message)
 
 
+def test_insertion_may_touch_every_part_fastened_to_the_mating_part(planner):
+    """A part mates with a subassembly: a box's slat goes across the end panels fastened to the bottom, and the
+    executive names the subassembly by its base part. The members' contact is allowed too, an outsider's is not."""
+    cell, mp = planner
+    sc = scene(cell)
+    sc.parts["base"] = ScenePart("base", at([-0.2, -0.25, 0.01], 0.0), [box([0.3, 0.1, 0.02])])
+    # a block fastened to the base, under where the stick comes to rest: the stick's target presses into it
+    sc.parts["member"] = ScenePart("member", at([-0.2, -0.25, 0.04], 0.0), [box([0.1, 0.1, 0.04])],
+                                   fastened_to=["base"])
+    q0 = cell.arms["left_arm"].home
+    pick = mp.plan_pick("left_arm", "stick", sc, q0)
+    assert pick.ok, pick.message
+    held = Holding("stick", pick.T_tool_mesh, pick.width)
+    target = at([-0.2, -0.25, 0.06 + 0.015 - 0.002], 0.0)
+    ok = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
+    assert ok.ok, (ok.reason, ok.message)
+    sc.parts["member"] = ScenePart("member", at([-0.2, -0.25, 0.04], 0.0), [box([0.1, 0.1, 0.04])])  # not fastened
+    blocked = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
+    assert not blocked.ok and blocked.reason in ("goal_in_collision", "straight_path_in_collision")
+
+
 def test_free_motions_keep_their_padding_where_they_can(planner):
     cell, mp = planner
     post = ScenePart("post", make_pose([0.0, 0.0, 0.0]), [box([0.04, 0.04, 0.4], np.array([-0.25, 0.15, 0.2]))])

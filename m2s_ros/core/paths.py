@@ -10,15 +10,14 @@ where the orchestrator runs the nodes) and must then lie under one of the roots;
     out = guard.check_write(request["path"], suffixes=(".png",))
 
 Roots come from the node's parameters: `read_roots` / `write_roots` (lists; replace the defaults), `extra_read_roots`
-(added), `max_read_mb`. Defaults: reads under the repository's data/ assets/ config/ runs/, the package's assets,
-../shared/datasets and the system temp folder (tests and tools stage files there); writes under runs/ and the temp
-folder. A deployment that wants less lists its roots.
+(added), `max_read_mb`. Defaults: reads under the repository's data/ assets/ config/ runs/, the package's assets and
+../shared/datasets; writes under runs/ only. The system temp folder is no root: tools stage files under runs/ (the
+test suite's conftest puts its temp folders there too). A deployment that wants less lists its roots.
 """
 from __future__ import annotations
 
 import os
 import stat
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -49,12 +48,11 @@ def datasets_root(given: str | os.PathLike[str] | None = None) -> Path:
 
 def default_read_roots() -> list[Path]:
     return [REPO_ROOT / "data", REPO_ROOT / "assets", REPO_ROOT / "config", REPO_ROOT / "runs",
-            REPO_ROOT / "m2s_ros" / "assets", REPO_ROOT / "m2s_ros" / "prompts", datasets_root(),
-            Path(tempfile.gettempdir())]
+            REPO_ROOT / "m2s_ros" / "assets", REPO_ROOT / "m2s_ros" / "prompts", datasets_root()]
 
 
 def default_write_roots() -> list[Path]:
-    return [REPO_ROOT / "runs", Path(tempfile.gettempdir())]
+    return [REPO_ROOT / "runs"]
 
 
 def _resolve(path: str | os.PathLike[str], base: Path) -> Path:

@@ -12,7 +12,6 @@ import argparse
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -69,7 +68,8 @@ def run(items: list[str], sources: list[str], trials: int, perception: str, doma
 
     say = (lambda *_a: None) if quiet else (lambda m: print(m, flush=True))
     rows = []
-    work = Path(tempfile.mkdtemp(prefix="m2s_cell_eval_"))
+    work = REPO_ROOT / "runs" / "eval" / time.strftime("cell-%Y%m%d-%H%M%S")  # under the nodes' roots
+    work.mkdir(parents=True, exist_ok=True)
     for source in sources:
         pose_source, checkpoint = POSE_SOURCES[source]
         if checkpoint is not None and not checkpoint.exists():

@@ -28,7 +28,7 @@ from m2s_ros.core.assembly.identity import off_target_details
 from m2s_ros.core.assembly.job import Job
 from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_for_graph
 from m2s_ros.core.assembly.run_record import RunRecord
-from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure
+from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure, absorbed
 from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.geometry import pose_from_json, pose_to_json
 from m2s_ros.core.perception import imaging
@@ -164,6 +164,9 @@ class RosCellPort:
     def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:
         for b in bodies:
             self.bodies[b.id] = b
+        for gone in absorbed(self.bodies.values()):  # merged into a subassembly: its members are no bodies now
+            for d in (self.bodies, self.poses, self.expected):
+                d.pop(gone, None)
         if self.job.perception == "oracle":
             truth = self.node.sim_part_poses(timeout=5.0)
             out = {b.id: truth[b.id] for b in bodies if b.id in truth}

@@ -109,6 +109,13 @@ class CellPort(Protocol):
     def snapshot(self, path: Path) -> None: ...
 
 
+def absorbed(bodies: Iterable[Body]) -> set[str]:
+    """Ids of the bodies whose parts all belong to a bigger body: merged into it, no longer things of their own (a
+    port that keeps them would show a subassembly's members twice, and a part mating with it would collide)."""
+    bs = list(bodies)
+    return {a.id for a in bs for b in bs if a.id != b.id and set(a.parts) < set(b.parts)}
+
+
 @dataclass
 class StepSpec:
     index: int  # position in the feasible order, 1-based for people

@@ -449,8 +449,11 @@ class MotionPlanner:
             closed = gripper_drive_for_width(held.width, self.limits)
             scene_c = PlanningScene(scene.parts, scene.arm_states, scene.arm_motions, {**scene.holding, arm: held})
             carry_checker = self._checker(arm, scene_c, held=held, gripper=closed)
-            # Insertion: the held part may touch its mating parts, and the table when it comes to rest on it.
-            allowed = {frozenset((held.part, m)) for m in mating}
+            # Insertion: the held part (and what is fastened to it) may touch its mating parts, and every part
+            # fastened to them (a slat laid across a box's end panels mates with the subassembly), and the table
+            # when it comes to rest on it.
+            mates = {g for m in mating for g in (m, *scene_c.group(m))}
+            allowed = {frozenset((h, g)) for h in (held.part, *scene_c.group(held.part)) for g in mates if h != g}
             body = self._group_body(scene_c, held.part)
             target_pts = transform_points(T_world_mesh_target, body.all_points())
             if target_pts[:, 2].min() < 0.005:
