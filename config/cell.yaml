@@ -21,6 +21,9 @@
         # fins and are taken from above along the thin top edge. Static, like the table: the simulator builds
         # them, the planner collides with them, perception removes them. Slots 7 cm apart: the open gripper
         # (85 mm) straddles one board without touching the next. Centres within 0.60 m of the nearer arm base.
+        # An end stop at each rack's outer end (stop: -1 / 1, the -x / +x end): boards stand against it, so the
+        # rack fixes where a board is along its slot too (the built item in the middle hides the boards' inner
+        # ends from the camera, and registration slid a box slat 45 mm along its slot).
         rack_left:
           centre: [-0.33, 0.47]
           yaw: 0.0
@@ -31,6 +34,8 @@
           fin_thickness: 0.008
           fin_height: 0.04
           margin: 0.01
+          stop: -1
+          stop_thickness: 0.008
         rack_right:
           centre: [0.33, 0.47]
           yaw: 0.0
@@ -41,6 +46,8 @@
           fin_thickness: 0.008
           fin_height: 0.04
           margin: 0.01
+          stop: 1
+          stop_thickness: 0.008
       arms:
         names: [left_arm, right_arm]
         left_arm:

@@ -90,9 +90,16 @@ def test_every_board_of_the_items_gets_a_slot_and_stays_there(cell, items):
     slots = rack_slots(cell)
     boards = [p for p, m in meshes.items() if is_board(m) and p != "p0"]
     assert len(boards) == 6
+    stops = {r.name: r.stop_x() for r in cell.racks}
     for pid in boards:
-        c = transform_points(lay[pid], np.asarray(meshes[pid].vertices)).mean(axis=0)
-        assert min(np.linalg.norm(c[:2] - s[2][:2, 3]) for s in slots) < 0.03, f"{pid} is not in a slot"
+        local = [transform_points(np.linalg.inv(s[2]), transform_points(lay[pid], np.asarray(meshes[pid].vertices)))
+                 for s in slots]
+        k = int(np.argmin([abs(q[:, 1].mean()) + abs(q[:, 0].mean()) for q in local]))
+        q, rack = local[k], slots[k][0]
+        assert abs(q[:, 1].mean()) < 0.005, f"{pid} is not in a slot"
+        # against the rack's end stop, the board's end 0.5 mm from it
+        end = q[:, 0].max() if stops[rack] > 0 else q[:, 0].min()
+        assert end == pytest.approx(stops[rack] - np.sign(stops[rack]) * 0.0005, abs=1e-4)
     import tempfile
     from pathlib import Path
 
@@ -197,3 +204,28 @@ def test_a_board_registered_up_its_own_plane_is_set_on_the_rack_plate(cell, item
     assert T is not None
     err = transform_points(T, pts) - transform_points(T_true, pts)
     assert np.abs(err).max() < 1e-3
+
+
+def test_a_board_registered_along_its_slot_stands_against_the_end_stop(cell, items):
+    """The built box hides the slats' inner ends from the camera, and registration slid one 45 mm along its slot
+    (past the stop, where no board can be); the rack's end stop fixes it there."""
+    from m2s_ros.core.mesh import sample_surface
+    from m2s_ros.core.perception.fixtures import slots_of_cell, snap_to_slot
+
+    slat = items["knagglig"].meshes[3]
+    slots = slots_of_cell(cell)
+    slot = next(s for s in slots if s.stop_x is not None)
+    T_true = board_in_rack(slat, slot.T_world_slot, upright_rotations(slat)[0], stop_x=slot.stop_x)
+    pts = sample_surface(slat, 3000, seed=0)[0]
+    along = slot.T_world_slot[:3, 0] * np.sign(slot.stop_x)
+    for slide in (-0.045, 0.045):  # inwards, and through the stop
+        T_reg = T_true.copy()
+        T_reg[:3, 3] += slide * along
+        T = snap_to_slot(T_reg, pts, transform_points(T_true, pts), slots)
+        assert T is not None
+        assert np.abs(transform_points(T, pts) - transform_points(T_true, pts)).max() < 1e-3
+    # far from the stop the registration's place along the slot stands (no stop holds it there)
+    T_reg = T_true.copy()
+    T_reg[:3, 3] -= 0.1 * along
+    T = snap_to_slot(T_reg, pts, transform_points(T_reg, pts), slots)
+    assert T is not None and abs(float((T[:3, 3] - T_true[:3, 3]) @ along)) == pytest.approx(0.1, abs=2e-3)

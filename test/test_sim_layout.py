@@ -120,8 +120,8 @@ def test_boards_stand_in_the_rack_on_their_side_of_the_item(cell):
                 continue
             here = transform_points(lay[pid], np.asarray(meshes[pid].vertices)).mean(axis=0)
             goal = transform_points(lay["p0"], np.asarray(meshes[pid].vertices)).mean(axis=0)
-            slot = min(slots, key=lambda s: np.linalg.norm(s[2][:2, 3] - here[:2]))
-            assert np.linalg.norm(slot[2][:2, 3] - here[:2]) < 0.01  # centred in a slot
+            slot = min(slots, key=lambda s: abs(s[2][1, 3] - here[1]) + abs(s[2][0, 3] - here[0]))
+            assert abs(slot[2][1, 3] - here[1]) < 0.001  # centred across a slot (along it against its end stop)
             assert here[2] - (slot[2][2, 3] + np.ptp(transform_points(lay[pid], np.asarray(meshes[pid].vertices))[:, 2]) / 2) \
                 == pytest.approx(0.0, abs=2e-3)  # standing on the rack's plate
             if abs(goal[0]) > 0.05:

@@ -132,6 +132,14 @@ class RackConfig:
     fin_thickness: float
     fin_height: float  # m, above the plate
     margin: float  # m, plate beyond the outer fins
+    stop: float = 0.0  # an end stop at the slots' +x end (1), -x end (-1), or none (0): boards stand against it
+    stop_thickness: float = 0.008
+
+    def stop_x(self) -> float | None:
+        """x (rack and slot frame) of the end stop's inner face, where a board's end rests; None without a stop."""
+        if not self.stop:
+            return None
+        return float(np.sign(self.stop)) * (self.length / 2 - self.stop_thickness)
 
     @property
     def depth(self) -> float:
@@ -156,6 +164,10 @@ class RackConfig:
                 yc = y + side * (w / 2 + self.fin_thickness / 2)
                 out.append((T @ _translation(0.0, yc, self.plate + self.fin_height / 2),
                             np.array([self.length, self.fin_thickness, self.fin_height])))
+        if self.stop:  # across all slots, as high as the fins
+            x = float(np.sign(self.stop)) * (self.length / 2 - self.stop_thickness / 2)
+            out.append((T @ _translation(x, 0.0, self.plate + self.fin_height / 2),
+                        np.array([self.stop_thickness, self.depth, self.fin_height])))
         return out
 
     @staticmethod
@@ -164,7 +176,8 @@ class RackConfig:
                        length=float(d["length"]), plate=float(d.get("plate", 0.01)),
                        slot_widths=tuple(float(w) for w in d["slot_widths"]), pitch=float(d["pitch"]),
                        fin_thickness=float(d.get("fin_thickness", 0.008)), fin_height=float(d.get("fin_height", 0.04)),
-                       margin=float(d.get("margin", 0.01)))
+                       margin=float(d.get("margin", 0.01)), stop=float(d.get("stop", 0.0)),
+                       stop_thickness=float(d.get("stop_thickness", 0.008)))
         if not r.slot_widths or r.pitch < max(r.slot_widths) + r.fin_thickness:
             raise ValueError(f"rack {name}: slots overlap (pitch {r.pitch} m)")
         return r

@@ -24,6 +24,7 @@ class Slot:
     T_world_slot: np.ndarray  # on the plate's top surface, on the slot's centre line; x along it, z up
     width: float  # m, between the fins
     length: float  # m, the rack's length along the slot
+    stop_x: float | None = None  # slot-frame x of the end stop's inner face (boards stand against it), or None
 
 
 def slots_of_cell(cell: object) -> tuple[Slot, ...]:
@@ -34,7 +35,7 @@ def slots_of_cell(cell: object) -> tuple[Slot, ...]:
         for y, w in zip(r.slot_offsets(), r.slot_widths):
             S = np.eye(4)
             S[:3, 3] = (0.0, y, r.plate)
-            out.append(Slot(T @ S, float(w), float(r.length)))
+            out.append(Slot(T @ S, float(w), float(r.length), r.stop_x()))
     return tuple(out)
 
 
@@ -55,12 +56,14 @@ _CUBE = _cube_rotations()
 
 
 def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.ndarray, slots: tuple[Slot, ...],
-                 max_tilt_deg: float = 15.0, max_shift: float = 0.03, max_rise: float = 0.06) -> np.ndarray | None:
+                 max_tilt_deg: float = 15.0, max_shift: float = 0.03, max_rise: float = 0.06,
+                 max_stop: float = 0.06) -> np.ndarray | None:
     """The board's pose as its slot holds it, or None when the registered pose is not a board standing in a slot
     (then the registration stands). `body_points`: the model's surface in the body frame; `seen`: the cluster's
     world points explained by this detection. Across the slot and along it the registration may be `max_shift` off;
     upwards `max_rise`: a board face-on slides up its own plane (the fins hide its bottom edge), and a board whose
-    footprint is in the slot stands on the plate."""
+    footprint is in the slot stands on the plate. A slot with an end stop: a board whose end is registered within
+    `max_stop` of it, or through it, stands against it."""
     from m2s_ros.core.planning.grasps import box_shape
 
     _, B, ext, _ = box_shape(body_points)  # the board's box axes (longest, middle, thinnest) in the body frame
@@ -94,10 +97,21 @@ def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.nda
             sx0, sx1 = np.percentile(s[:, 0], [0.5, 99.5])
             if abs((sx1 - sx0) - (hi[0] - lo[0])) < 0.015:
                 x = (sx0 + sx1) / 2
+        stopped = False
+        if slot.stop_x is not None:
+            # against the end stop: where the registered end nearer it is within max_stop of it (a hidden inner
+            # end lets registration slide along the slot; the stop does not)
+            half = (hi[0] - lo[0]) / 2
+            end = local[:, 0].max() if slot.stop_x > 0 else local[:, 0].min()
+            beyond = float(np.sign(slot.stop_x)) * (end - slot.stop_x)  # > 0: through the stop, which cannot be
+            if -max_stop < beyond < 0.15:
+                x, stopped = slot.stop_x - np.sign(slot.stop_x) * (half + 0.0005), True
         T_new[:3, 3] = [x - (lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, 0.0005 - lo[2]]
         T = slot.T_world_slot @ T_new
-        d = transform_points(T, body_points).mean(0) - pts.mean(0)
-        shift = np.linalg.norm(d[:2])  # the drop onto the plate is bounded above
+        d = transform_points(invert(slot.T_world_slot), transform_points(T, body_points).mean(0)[None])[0] - \
+            transform_points(invert(slot.T_world_slot), pts.mean(0)[None])[0]
+        # the drop onto the plate is bounded above, the slide to the stop by max_stop
+        shift = abs(d[1]) if stopped else np.linalg.norm(d[:2])
         if shift > max_shift:
             log.debug("slot snap would move a board %.0f mm: registration kept", shift * 1e3)
             continue

@@ -116,13 +116,17 @@ def rack_slots(cell: CellConfig) -> list[tuple[str, int, np.ndarray, float]]:
     return out
 
 
-def board_in_rack(mesh: trimesh.Trimesh, T_world_slot: np.ndarray, R: np.ndarray, lift: float = 0.0005
-                  ) -> np.ndarray:
-    """T_world_mesh of a board standing in a slot: rotated by R, centred on the slot, just above its floor."""
+def board_in_rack(mesh: trimesh.Trimesh, T_world_slot: np.ndarray, R: np.ndarray, lift: float = 0.0005,
+                  stop_x: float | None = None) -> np.ndarray:
+    """T_world_mesh of a board standing in a slot: rotated by R, centred across the slot, just above its floor;
+    along the slot centred, or with its end `lift` from the end stop at slot-frame x `stop_x`."""
     T = R.copy()
     pts = transform_points(T, np.asarray(mesh.vertices, float))
-    c = (pts.min(axis=0) + pts.max(axis=0)) / 2
-    T[:3, 3] -= [c[0], c[1], pts[:, 2].min() - lift]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    c = (lo + hi) / 2
+    T[:3, 3] -= [c[0], c[1], lo[2] - lift]
+    if stop_x is not None:
+        T[0, 3] += stop_x - np.sign(stop_x) * ((hi[0] - lo[0]) / 2 + lift)
     return T_world_slot @ T
 
 
@@ -163,7 +167,7 @@ def place_boards(ms: Mapping[str, trimesh.Trimesh], cell: CellConfig, rng: np.ra
         tall = ext[1] > 0.15
         slot = max(fits, key=lambda s: (s[1] if tall else -s[1], float(rng.random())))
         free.remove(slot)
-        out[pid] = board_in_rack(ms[pid], slot[2], upright_rotations(ms[pid])[0])
+        out[pid] = board_in_rack(ms[pid], slot[2], upright_rotations(ms[pid])[0], stop_x=racks[slot[0]].stop_x())
     return out
 
 
