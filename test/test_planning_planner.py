@@ -161,6 +161,26 @@ def test_insertion_may_touch_every_part_fastened_to_the_mating_part(planner):
     assert not blocked.ok and blocked.reason in ("goal_in_collision", "straight_path_in_collision")
 
 
+def test_a_part_goes_in_sideways_where_straight_down_passes_through_its_mates(planner):
+    """A box's lower slat lies across the end panels' side edges: from above it would pass through their upper
+    parts, so it is inserted sideways, towards its mates (two posts fastened together, the stick held between them)."""
+    cell, mp = planner
+    sc = scene(cell)
+    sc.parts["base"] = ScenePart("base", at([-0.2, -0.40, 0.075], 0.0), [box([0.1, 0.04, 0.15])])
+    sc.parts["post"] = ScenePart("post", at([-0.2, -0.10, 0.075], 0.0), [box([0.1, 0.04, 0.15])],
+                                 fastened_to=["base"])
+    q0 = cell.arms["left_arm"].home
+    pick = mp.plan_pick("left_arm", "stick", sc, q0)
+    assert pick.ok, pick.message
+    held = Holding("stick", pick.T_tool_mesh, pick.width)
+    target = at([-0.15 + 0.015 - 0.001, -0.25, 0.05], np.pi / 2)  # 1 mm into both posts' side faces
+    down = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"], insertion_dir=(0, 0, -1))
+    assert not down.ok
+    res = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
+    assert res.ok, (res.reason, res.message)
+    np.testing.assert_allclose(res.stats["insertion_dir"], [-1.0, 0.0, 0.0], atol=1e-3)
+
+
 def test_free_motions_keep_their_padding_where_they_can(planner):
     cell, mp = planner
     post = ScenePart("post", make_pose([0.0, 0.0, 0.0]), [box([0.04, 0.04, 0.4], np.array([-0.25, 0.15, 0.2]))])

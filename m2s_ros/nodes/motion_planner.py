@@ -187,8 +187,10 @@ class MotionPlannerNode(M2SNode):
         self._publish_markers(arm, trajs)
 
     @staticmethod
-    def _direction(req: dict[str, Any]) -> np.ndarray:
-        d = finite_array(req.get("insertion_dir", (0, 0, -1)), "insertion_dir", (3,))
+    def _direction(req: dict[str, Any]) -> np.ndarray | None:
+        if "insertion_dir" not in req:
+            return None  # the planner's choice: down, else sideways towards the mating parts
+        d = finite_array(req["insertion_dir"], "insertion_dir", (3,))
         if float(np.linalg.norm(d)) < 1e-6:
             raise InvalidInput("insertion_dir: a zero vector has no direction")
         return d

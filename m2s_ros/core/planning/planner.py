@@ -431,11 +431,42 @@ class MotionPlanner:
             return PickPlan(False, f.reason, f.message, stats={"total_ms": 1e3 * (time.perf_counter() - t0)})
 
     def plan_place(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
-                   q_start: Sequence[float], *, mating: Sequence[str] = (), insertion_dir: Sequence[float] = (0, 0, -1),
-                   backoff: float | None = None) -> PlacePlan:
+                   q_start: Sequence[float], *, mating: Sequence[str] = (),
+                   insertion_dir: Sequence[float] | None = None, backoff: float | None = None) -> PlacePlan:
         """Carry the held part to its target: pre-place, straight insertion (contact with `mating` parts allowed),
         release, retreat. `backoff` (m): the part is in contact with its mate now (a try of the insertion search):
-        the carry is one straight tool move to `backoff` before the target, contact allowed, not a free motion."""
+        the carry is one straight tool move to `backoff` before the target, contact allowed, not a free motion.
+        `insertion_dir` None: straight down, else sideways towards the mating parts (a box's lower slat goes onto the
+        end panels' edges from outside: from above it would pass through their upper edges)."""
+        if insertion_dir is not None:
+            return self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+        first = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, (0.0, 0.0, -1.0), backoff)
+        side = self._towards_mates(held, T_world_mesh_target, scene, mating)
+        if first.ok or side is None or first.reason not in ("goal_in_collision", "no_ik", "straight_path_in_collision",
+                                                            "no_straight_path"):
+            return first
+        again = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, side, backoff)
+        if again.ok:
+            again.stats["insertion_dir"] = [round(float(v), 4) for v in side]
+        return again if again.ok else first
+
+    def _towards_mates(self, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
+                       mating: Sequence[str]) -> np.ndarray | None:
+        """Horizontal unit direction from the held part at its target to the centre of its mating parts (and what
+        is fastened to them), or None when they are (nearly) straight below it."""
+        mates = {g for m in mating for g in (m, *scene.group(m)) if g in scene.parts}
+        if not mates or held.part not in scene.parts:
+            return None
+        c_mates = np.vstack([scene.parts[g].world_points() for g in mates]).mean(axis=0)
+        c_part = transform_points(T_world_mesh_target, self._group_body(scene, held.part).all_points()).mean(axis=0)
+        d = c_mates - c_part
+        d[2] = 0.0
+        n = float(np.linalg.norm(d))
+        return d / n if n > 0.01 else None
+
+    def _place_along(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
+                     q_start: Sequence[float], mating: Sequence[str], insertion_dir: Sequence[float],
+                     backoff: float | None) -> PlacePlan:
         t0 = time.perf_counter()
         try:
             self._arm(arm)
