@@ -229,3 +229,20 @@ def test_a_board_registered_along_its_slot_stands_against_the_end_stop(cell, ite
     T_reg[:3, 3] -= 0.1 * along
     T = snap_to_slot(T_reg, pts, transform_points(T_reg, pts), slots)
     assert T is not None and abs(float((T[:3, 3] - T_true[:3, 3]) @ along)) == pytest.approx(0.1, abs=2e-3)
+
+
+def test_a_board_sliding_along_its_gripped_edge_is_still_held(cell, items):
+    """A board taken on its top edge that sits 20 mm along that edge from where the pick meant is held as firmly
+    (placed from where it is seen); the same move across the edge, or down it, loosens the hold."""
+    from m2s_ros.core.planning.grasps import loosening_shift
+
+    side = items["variera"].meshes[1]
+    _, _, T_slot, _ = rack_slots(cell)[0]
+    pts = transform_points(board_in_rack(side, T_slot, upright_rotations(side)[0]), np.asarray(side.vertices))
+    g = grasp_candidates(pts)[0]
+    edge, across, up = g.T_world_tool[:3, 0], g.T_world_tool[:3, 1], -g.T_world_tool[:3, 2]
+    assert abs(edge @ (pts[pts[:, 0].argmax()] - pts[pts[:, 0].argmin()])) > 0.2  # x runs along the long edge
+    assert loosening_shift(0.02 * edge, g.T_world_tool, g.kind) == pytest.approx(0.0, abs=1e-9)
+    assert loosening_shift(0.02 * up, g.T_world_tool, g.kind) == pytest.approx(0.02)
+    assert loosening_shift(0.02 * across + 0.02 * edge, g.T_world_tool, g.kind) == pytest.approx(0.02)
+    assert loosening_shift(0.02 * edge, g.T_world_tool, "stick_top") == pytest.approx(0.02)  # a leg may fall

@@ -29,6 +29,7 @@ from m2s_ros.core.assembly.job import Job
 from m2s_ros.core.assembly.prepare import PreparedJob, prepare_job, step_images_for_graph
 from m2s_ros.core.assembly.run_record import RunRecord
 from m2s_ros.core.assembly.runner import AssemblyRunner, Body, Cancelled, StepFailure, absorbed
+from m2s_ros.core.planning.grasps import loosening_shift
 from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.geometry import pose_from_json, pose_to_json
 from m2s_ros.core.perception import imaging
@@ -281,7 +282,7 @@ class RosCellPort:
                 self.release(arm)  # open, out of the camera's way
                 raise StepFailure("grasp_slipped", f"{arm} lifted nothing: {body.id} slipped out of the grasp")
         if self.node.look_in_hand and plan.get("held_pose"):
-            slipped = self._look_in_hand(arm, body, plan["held_pose"])
+            slipped = self._look_in_hand(arm, body, plan["held_pose"], plan.get("grasp") or {})
             if slipped is not None and lay is not None:
                 self._set_back(arm, body, lay, slipped)
                 raise StepFailure("grasp_slipped", f"{body.id} sits in {arm}'s hand far from where the pick put it; "
@@ -303,7 +304,8 @@ class RosCellPort:
         self.retreat[arm] = self._trajectory(plan, "retreat")
         self.release(arm)
 
-    def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any]) -> np.ndarray | None:
+    def _look_in_hand(self, arm: str, body: Body, held_pose: dict[str, Any], grasp: dict[str, Any]
+                      ) -> np.ndarray | None:
         """Where the lifted part sits in the hand, as the camera sees it; the place is then planned from that.
         Returns the seen pose when it is too far from the planned one to be held that way (else None)."""
         try:
@@ -315,7 +317,12 @@ class RosCellPort:
         if not rep.get("found"):
             self.record.event("in_hand_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
             return
-        if float(rep.get("shift_mm", 0.0)) > 1e3 * self.node.in_hand_max_shift:
+        shift_mm = float(rep.get("shift_mm", 0.0))
+        if rep.get("shift_xyz_mm") and grasp.get("pose"):
+            shift_mm = loosening_shift(np.asarray(rep["shift_xyz_mm"], float), pose_from_json(grasp["pose"]),
+                                       str(grasp.get("kind", "")))
+            fields["loosening_mm"] = round(shift_mm, 2)
+        if shift_mm > 1e3 * self.node.in_hand_max_shift:
             # 33 of 35 looks in session 8 moved the grasp 0.3-5 mm; after a 15 mm one a leg was pressed on 30 deg
             # askew, after a 28 mm one it fell: held like that it is set back down and taken again
             self.record.event("in_hand_slipped", body=body.id, arm=arm, **fields)

@@ -220,11 +220,14 @@ class Located:
     n_inliers: int = 0
     fitness: float = 0.0
     reason: str = ""
+    shift_xyz_m: np.ndarray | None = None  # the same move as a world vector
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"found": self.T_world_body is not None, "shift_mm": round(1e3 * self.shift_m, 2),
                                "angle_deg": round(float(np.degrees(self.angle_rad)), 3), "n_points": self.n_inliers,
                                "fitness": round(self.fitness, 4)}
+        if self.shift_xyz_m is not None:
+            out["shift_xyz_mm"] = [round(1e3 * float(v), 2) for v in self.shift_xyz_m]
         if self.T_world_body is not None:
             out["pose"] = pose_to_json(self.T_world_body)
         if self.reason:
@@ -370,7 +373,7 @@ class Identifier:
         shift = float(np.linalg.norm(c1 - c0))
         dR = T_prior[:3, :3].T @ T_body[:3, :3]
         angle = float(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-        out = Located(T_body, shift, angle, h.n_inliers, float(h.fitness))
+        out = Located(T_body, shift, angle, h.n_inliers, float(h.fitness), shift_xyz_m=c1 - c0)
         if not np.isfinite(h.score) or h.n_inliers < p.min_inliers:
             out.T_world_body, out.reason = None, f"{h.n_inliers} points explained (fewer than {p.min_inliers})"
         elif h.violation_frac > p.max_violation:

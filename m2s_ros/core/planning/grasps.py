@@ -184,3 +184,14 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
                                                      "board_edge", prior))
     out.sort(key=lambda g: -g.prior)
     return out
+
+
+def loosening_shift(shift: np.ndarray, T_world_tool: np.ndarray, kind: str) -> float:
+    """How far a held part moved in the hand (world vector, m) in the directions that loosen the hold: all of it,
+    except along the gripped edge of a board (`board_edge`: closing across the board, the edge along the tool's x
+    axis), where a board stays held as firmly 10-30 mm off-centre and the place is planned from where it is seen."""
+    d = np.asarray(shift, float)
+    if kind == "board_edge":
+        e = np.asarray(T_world_tool, float)[:3, 0]
+        d = d - e * float(d @ e)
+    return float(np.linalg.norm(d))
