@@ -140,3 +140,24 @@ def test_sticks_are_laid_out_lying_never_on_their_end():
     for pid in ("p1", "p2", "p3", "p4"):
         assert not _stands_on_end(meshes[pid], layout[pid]), pid
         assert np.ptp(transform_points(layout[pid], meshes[pid].vertices)[:, 2]) < 0.05
+
+
+def test_a_cached_layout_is_redrawn_when_the_cell_changes(cell, tmp_path):
+    """The layout is cached beside the item, keyed by what draws it: a layout cached before the racks got their
+    end stops had put the boards where perception no longer expected them (12 mm along the slot)."""
+    import copy
+    import dataclasses
+
+    from m2s_ros.core.assembly.job import Job
+    from m2s_ros.core.assembly.prepare import prepare_job
+
+    (tmp_path / "manual").mkdir()
+    job = Job(name="t", item="generated:variera:0", manual=str(tmp_path / "manual"), layout_seed=3)
+    a = prepare_job(job, cell, cache=tmp_path / "items")
+    again = prepare_job(job, cell, cache=tmp_path / "items")
+    raw = copy.deepcopy(cell.raw)
+    raw["fixtures"]["rack_left"]["stop"] = 0
+    prepare_job(job, dataclasses.replace(cell, raw=raw), cache=tmp_path / "items")
+    assert len(list((tmp_path / "items").rglob("layout_seed3_*.json"))) == 2  # drawn again, not read back
+    for pid in a.layout:
+        np.testing.assert_allclose(a.layout[pid], again.layout[pid], atol=1e-6)  # read back from the cache

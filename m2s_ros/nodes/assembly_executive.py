@@ -150,8 +150,15 @@ class RosCellPort:
         if not res.success:
             raise StepFailure("gripper_failed", f"{arm}: {res.message}")
 
+    def _drop_absorbed(self) -> None:
+        """Bodies merged into a subassembly are no bodies now (the runner grows the base's Body in place)."""
+        for gone in absorbed(self.bodies.values()):
+            for d in (self.bodies, self.poses, self.expected):
+                d.pop(gone, None)
+
     def _set_scene(self, held: dict[str, str] | None = None, at: dict[str, np.ndarray] | None = None) -> None:
         """The planner's scene from the last known poses; `at` moves bodies for a what-if plan."""
+        self._drop_absorbed()
         bodies = []
         poses = {**self.poses, **(at or {})}
         for b in self.bodies.values():
@@ -165,9 +172,7 @@ class RosCellPort:
     def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:
         for b in bodies:
             self.bodies[b.id] = b
-        for gone in absorbed(self.bodies.values()):  # merged into a subassembly: its members are no bodies now
-            for d in (self.bodies, self.poses, self.expected):
-                d.pop(gone, None)
+        self._drop_absorbed()
         if self.job.perception == "oracle":
             truth = self.node.sim_part_poses(timeout=5.0)
             out = {b.id: truth[b.id] for b in bodies if b.id in truth}

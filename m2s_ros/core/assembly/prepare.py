@@ -1,6 +1,7 @@
 """Turn a job into files the nodes read: the item folder, the manual's pages and step drawings, the layout."""
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import dataclass
@@ -86,7 +87,7 @@ def step_images_for_graph(graph: dict, item: Item, manual_dir: Path, seed: int =
 
 def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> PreparedJob:
     """Item folder, manual pages (rendered when the job says `render`) and the seeded table layout."""
-    from m2s_ros.core.sim.layout import random_layout
+    from m2s_ros.core.sim.layout import LAYOUT_VERSION, random_layout
 
     cache = cache or (REPO_ROOT / "runs" / "items")
     item, item_dir = materialise_item(job.item, cache)
@@ -98,7 +99,10 @@ def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> Prepar
         manual_dir = Path(job.manual)
         if not manual_dir.is_dir():
             raise FileNotFoundError(f"job {job.name}: manual folder {manual_dir} not found")
-    layout_file = item_dir / f"layout_seed{job.layout_seed}.json"
+    # keyed by what draws it (the cell's config, the layout code's version): a layout cached before the racks got
+    # their end stops put the boards where perception no longer expected them
+    key = hashlib.sha1(json.dumps([LAYOUT_VERSION, cell.raw], sort_keys=True, default=str).encode()).hexdigest()[:10]
+    layout_file = item_dir / f"layout_seed{job.layout_seed}_{key}.json"
     if layout_file.exists():
         layout = {k: pose_from_json(v) for k, v in json.loads(layout_file.read_text()).items()}
     else:

@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 MeshLike = trimesh.Trimesh | str | Path
 
+LAYOUT_VERSION = 2  # bump when a change of this module moves where parts are laid out (cached layouts are redrawn)
+
 
 def _as_mesh(m: MeshLike) -> trimesh.Trimesh:
     return m if isinstance(m, trimesh.Trimesh) else load_mesh(m)
