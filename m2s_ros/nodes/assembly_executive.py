@@ -82,6 +82,8 @@ class RosCellPort:
         self.hardware = node.hardware
         self.poses: dict[str, np.ndarray] = {}  # last known world pose per body id
         self.bodies: dict[str, Body] = {}
+        # detect requests of this run, numbered on in the run record (a resumed run adds to them)
+        self._captures = len(list(record.path("steps").glob("detect_*.json")))
         self.retreat: dict[str, dict] = {}
         self.placed_grasp: dict[str, dict | None] = {}  # arm -> the grasp its last place was planned with
         self.held: dict[str, str] = {}
@@ -182,6 +184,11 @@ class RosCellPort:
                 specs = [{**self._body_json(b), **({"expected": pose_to_json(self.expected[b.id])}
                                                    if b.id in self.expected else {})} for b in bodies]
                 rep = self._json("/perception/detect", {"bodies": specs}, timeout=60.0)
+                # what perception was asked and answered, in the run record (replayable offline, as the estimates)
+                self._captures += 1
+                dump = self.record.path(f"steps/detect_{self._captures:03d}.json")
+                dump.parent.mkdir(parents=True, exist_ok=True)
+                dump.write_text(json.dumps({"request": {"bodies": specs}, "reply": rep}))
             except JsonServiceError as e:
                 raise StepFailure("perception_failed", f"{e.code}: {e.message}") from e
             out = {p["id"]: pose_from_json(p["pose"]) for p in rep.get("parts", []) if p.get("pose")}

@@ -805,10 +805,24 @@ class Identifier:
         # table (a thin stick floating in a thicker leg's cloud) or below it (the leg sunk into a stick's cloud)
         # is a pose no part takes, though each fits the visible surfaces within the tolerance
         z_low = float(model_world[:, 2].min())
+        # measured from what it stands on: a board in a rack stands on its plate, 1 cm up (taken for floating, a
+        # box's end panel lost its rack to the box's bottom board, which then lost its own cluster to the panel)
+        z_low -= self._support(model_world[model_world[:, 2] < z_low + 0.002])
         if z_low < p.float_gap_m[1]:
             bad = float(np.clip((abs(z_low) - p.float_gap_m[0]) / p.float_gap_m[0], 0.0, 1.0))
             score -= p.float_penalty * bad * soft
         return Hypothesis(T_world_canon, score, n_inl, inl, rmse, vis, viol, tot, near, len(pts))
+
+    def _support(self, low_points: np.ndarray) -> float:
+        """Height of the fixture top (a rack's plate) under most of these points; 0 (the table) when none."""
+        best = 0.0
+        for T, ext in self.segment_params.exclude_boxes:
+            local = transform_points(invert(T), low_points)
+            inside = np.all(np.abs(local[:, :2]) <= ext[:2] / 2, axis=1)
+            top = float(T[2, 3] + ext[2] / 2)
+            if inside.mean() > 0.5 and top < 0.05 and top > best:  # a plate, not a fin or a stop
+                best = top
+        return best
 
     # -- instances and labels -------------------------------------------------------------------------------
     def _assign_instances(self, dets: list[Detection], prior: dict[str, np.ndarray]) -> None:
