@@ -207,6 +207,29 @@ def test_a_leg_seen_where_its_fastened_twin_stands_is_not_a_failed_verification(
     assert lost["failed"]["reason"].startswith("verify_failed"), lost["failed"]
 
 
+class UnseenFastenedCell(DesignCell):
+    """The camera does not see a part once it is fastened (a box's slat, edge-on to it)."""
+
+    def __init__(self, meshes, design):
+        super().__init__(meshes, design)
+        self.fastened: list[str] = []
+
+    def fasten(self, body, to):
+        out = super().fasten(body, to)
+        self.fastened.append(body.id)
+        return out
+
+    def locate(self, bodies):
+        return {k: v for k, v in super().locate(bodies).items() if k not in self.fastened}
+
+
+def test_a_part_the_camera_does_not_see_once_fastened_keeps_the_worlds_verdict(tmp_path, meshes, design):
+    summary = _runner(tmp_path, UnseenFastenedCell(meshes, design), meshes).run()
+    assert summary["failed"] is None and summary["matches_design"] is True, summary["failed"]
+    events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events].count("verify_unseen") >= 1
+
+
 class PressedBaseCell(DesignCell):
     """A part pressed in pushes the clamped seat 5 mm aside; the world fastens it at its design pose relative to the
     seat as it then was, says where that was (base_pose), and the clamp pulls the seat back with the part."""

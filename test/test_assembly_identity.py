@@ -103,3 +103,16 @@ def test_off_target_details_reads_the_simulators_message():
 
 def test_ids():
     assert identity.body_id(7) == "p7" and identity.part_of("p12") == 12
+
+
+def test_a_twin_seen_where_another_id_is_expected_takes_that_id_not_the_unseen_ones():
+    """Three identical slats; p1 (fastened edge-on to the camera) is not seen, and perception called the slat lying
+    where p2 is expected p1: it is p2, and p1 stays unseen (not 647 mm from where it was fastened)."""
+    meshes = {0: trimesh.creation.box((0.3, 0.3, 0.02)), 1: _leg((0.0, 0.0, 0.0)), 2: _leg((0.0, 0.0, 0.0)),
+              3: _leg((0.0, 0.0, 0.0))}
+    expected = {"p1": make_pose([0.15, 0.0, 0.07]), "p2": make_pose([-0.34, 0.4, 0.06]),
+                "p3": make_pose([-0.34, 0.47, 0.06])}
+    seen = {"p1": make_pose([-0.341, 0.4, 0.06]), "p3": make_pose([-0.342, 0.47, 0.06])}
+    out = identity.resolve_identities(seen, expected, [[1, 2, 3]], meshes, single=["p1", "p2", "p3"])
+    assert set(out) == {"p2", "p3"}
+    assert np.allclose(out["p2"], seen["p1"]) and np.allclose(out["p3"], seen["p3"])

@@ -63,8 +63,8 @@ def identical_classes(bodies: Mapping[str, Sequence[int]], equivalence: Iterable
 
 
 def match_nearest(here: np.ndarray, there: np.ndarray) -> list[tuple[int, int]]:
-    """(row, column) pairs of the assignment of points `here` to points `there` (same count, any dimension) with
-    the least total distance (the Hungarian method)."""
+    """(row, column) pairs of the assignment of points `here` to points `there` (any dimension; with unequal counts,
+    as many pairs as the fewer) with the least total distance (the Hungarian method)."""
     cost = np.linalg.norm(np.asarray(here, float)[:, None, :] - np.asarray(there, float)[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(cost)
     return [(int(r), int(c)) for r, c in zip(rows, cols)]
@@ -106,15 +106,28 @@ def resolve_identities(seen: Mapping[str, np.ndarray], expected: Mapping[str, np
     single = set(single)
     out = dict(seen)
     for group in equivalence:
-        ids = [body_id(p) for p in group if body_id(p) in seen and body_id(p) in expected and body_id(p) in single]
-        if len(ids) < 2:
+        members = [body_id(p) for p in group if body_id(p) in single]
+        dets = [i for i in members if i in seen]
+        exps = [i for i in members if i in expected]
+        if not dets or not exps or (len(exps) < 2 and dets == exps):
             continue
-        centre = np.array([part_centre(meshes[part_of(i)], seen[i]) for i in ids])
-        expect = np.array([part_centre(meshes[part_of(i)], expected[i]) for i in ids])
-        for r, c in match_nearest(centre, expect):
+        # any detection may be any expected id: one that was not seen (a slat fastened edge-on to the camera) must
+        # not lend its label to a twin seen where another id is expected
+        centre = np.array([part_centre(meshes[part_of(i)], seen[i]) for i in dets])
+        expect = np.array([part_centre(meshes[part_of(i)], expected[i]) for i in exps])
+        pairs = match_nearest(centre, expect)
+        for i in dets:
+            out.pop(i, None)
+        taken = {exps[c] for _, c in pairs}
+        spare = [i for i in members if i not in taken and i not in expected]
+        for r, c in pairs:
             # the detection is in the mesh frame of the id perception gave it; identical parts' meshes are stored
             # in different places (the assembled item's), so it is re-expressed in the frame of the id it keeps
-            out[ids[c]] = pose_as_part(seen[ids[r]], part_of(ids[r]), part_of(ids[c]), meshes)
+            out[exps[c]] = pose_as_part(seen[dets[r]], part_of(dets[r]), part_of(exps[c]), meshes)
+        for r in sorted(set(range(len(dets))) - {r for r, _ in pairs}):  # more seen than expected: unexpected ids
+            if spare:
+                i = spare.pop(0)
+                out[i] = pose_as_part(seen[dets[r]], part_of(dets[r]), part_of(i), meshes)
     return out
 
 
