@@ -41,7 +41,7 @@
           yaw: 0.0
           length: 0.50
           plate: 0.01
-          slot_widths: [0.024, 0.045, 0.045]
+          slot_widths: [0.024, 0.024, 0.045]   # two narrow slots a side: a 12 mm slat leans ~20 deg in a 45 mm one
           pitch: 0.07
           fin_thickness: 0.008
           fin_height: 0.04
