@@ -346,3 +346,23 @@ def test_bodies_merged_into_a_subassembly_are_no_bodies_of_their_own():
     grown, end_a, end_b, slat = Body("p0", [0, 1, 2]), Body("p1", [1]), Body("p2", [2]), Body("p3", [3])
     assert absorbed([grown, end_a, end_b, slat]) == {"p1", "p2"}
     assert absorbed([Body("p0", [0]), end_a, slat]) == set()
+
+
+def test_a_step_places_its_parts_bottom_up(tmp_path):
+    """A box side: the step lists the upper slat first (identical slats trade targets, so the graph's order says
+    nothing); placed first, it would block the way down to the lower one."""
+    post = trimesh.creation.box((0.05, 0.3, 0.3))
+    post.apply_translation((0, 0, 0.15))
+    meshes = {0: post}
+    for i, z in ((1, 0.25), (2, 0.08)):  # part 1 above part 2
+        slat = trimesh.creation.box((0.012, 0.3, 0.1))
+        slat.apply_translation((0.031, 0, z))
+        meshes[i] = slat
+    graph = {"steps": [{"id": 0, "children": [[0], [1], [2]]}], "equivalence": []}
+    image = tmp_path / "m0.png"
+    image.write_bytes(b"png")
+    cell = FakeCell(meshes)
+    AssemblyRunner(port=cell, record=RunRecord(tmp_path / "run"), meshes=meshes, graph=graph,
+                   manual_images={0: image}, arms=["left_arm"], points_per_component=512).run()
+    places = [c.split()[-1] for c in cell.calls if c.startswith("place")]
+    assert places == ["p2", "p1"], cell.calls

@@ -726,7 +726,10 @@ class AssemblyRunner:
         targets = self.targets_for(step, comps, base, poses)
         self.record.event("targets", step=k, base=base.id,
                           targets={cid: pose_to_json(T) for cid, T in targets.items()})
-        movers = [c for c in comps if c.id != base.id]
+        # bottom up: a part whose slot lies above another's would block the way to it (the box's upper slats
+        # over its lower ones); identical parts traded targets, so the graph's order does not say this
+        movers = sorted((c for c in comps if c.id != base.id),
+                        key=lambda c: round(self._lowest_point(c, targets[c.id]), 2))
         hold = getattr(self.port, "hold_base", None)
         if hold:
             hold(base, movers)  # the base stays put while parts are pushed into it (a clamp; in sim a joint)
