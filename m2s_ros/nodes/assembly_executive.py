@@ -183,7 +183,8 @@ class RosCellPort:
                 # where each body was last seen or put: a hypothesis for perception besides the image's own
                 specs = [{**self._body_json(b), **({"expected": pose_to_json(self.expected[b.id])}
                                                    if b.id in self.expected else {})} for b in bodies]
-                rep = self._json("/perception/detect", {"bodies": specs}, timeout=60.0)
+                # a capture that must search for a part it cannot see (a slat fastened edge-on) took 62 s on 2 cores
+                rep = self._json("/perception/detect", {"bodies": specs}, timeout=180.0)
                 # what perception was asked and answered, in the run record (replayable offline, as the estimates)
                 self._captures += 1
                 dump = self.record.path(f"steps/detect_{self._captures:03d}.json")
