@@ -140,19 +140,28 @@ def test_insertion_contact_only_with_mating_parts(planner):
     assert ok.ok, (ok.reason, ok.message)
 
 
+def _fastened_pair(sc, base, member):
+    """Two boxes, (name, centre, extents) each, the second fastened to the first."""
+    sc.parts[base[0]] = ScenePart(base[0], at(base[1], 0.0), [box(base[2])])
+    sc.parts[member[0]] = ScenePart(member[0], at(member[1], 0.0), [box(member[2])], fastened_to=[base[0]])
+
+
+def _picked_stick(cell, mp, sc):
+    """The left arm's pick of the scene's stick from home, and what it then holds."""
+    pick = mp.plan_pick("left_arm", "stick", sc, cell.arms["left_arm"].home)
+    assert pick.ok, pick.message
+    return pick, Holding("stick", pick.T_tool_mesh, pick.width)
+
+
 def test_insertion_may_touch_every_part_fastened_to_the_mating_part(planner):
     """A part mates with a subassembly: a box's slat goes across the end panels fastened to the bottom, and the
     executive names the subassembly by its base part. The members' contact is allowed too, an outsider's is not."""
     cell, mp = planner
     sc = scene(cell)
-    sc.parts["base"] = ScenePart("base", at([-0.2, -0.25, 0.01], 0.0), [box([0.3, 0.1, 0.02])])
     # a block fastened to the base, under where the stick comes to rest: the stick's target presses into it
-    sc.parts["member"] = ScenePart("member", at([-0.2, -0.25, 0.04], 0.0), [box([0.1, 0.1, 0.04])],
-                                   fastened_to=["base"])
-    q0 = cell.arms["left_arm"].home
-    pick = mp.plan_pick("left_arm", "stick", sc, q0)
-    assert pick.ok, pick.message
-    held = Holding("stick", pick.T_tool_mesh, pick.width)
+    _fastened_pair(sc, ("base", [-0.2, -0.25, 0.01], [0.3, 0.1, 0.02]),
+                   ("member", [-0.2, -0.25, 0.04], [0.1, 0.1, 0.04]))
+    pick, held = _picked_stick(cell, mp, sc)
     target = at([-0.2, -0.25, 0.06 + 0.015 - 0.002], 0.0)
     ok = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"])
     assert ok.ok, (ok.reason, ok.message)
@@ -166,13 +175,9 @@ def test_a_part_goes_in_sideways_where_straight_down_passes_through_its_mates(pl
     parts, so it is inserted sideways, towards its mates (two posts fastened together, the stick held between them)."""
     cell, mp = planner
     sc = scene(cell)
-    sc.parts["base"] = ScenePart("base", at([-0.2, -0.40, 0.075], 0.0), [box([0.1, 0.04, 0.15])])
-    sc.parts["post"] = ScenePart("post", at([-0.2, -0.10, 0.075], 0.0), [box([0.1, 0.04, 0.15])],
-                                 fastened_to=["base"])
-    q0 = cell.arms["left_arm"].home
-    pick = mp.plan_pick("left_arm", "stick", sc, q0)
-    assert pick.ok, pick.message
-    held = Holding("stick", pick.T_tool_mesh, pick.width)
+    _fastened_pair(sc, ("base", [-0.2, -0.40, 0.075], [0.1, 0.04, 0.15]),
+                   ("post", [-0.2, -0.10, 0.075], [0.1, 0.04, 0.15]))
+    pick, held = _picked_stick(cell, mp, sc)
     target = at([-0.15 + 0.015 - 0.001, -0.25, 0.05], np.pi / 2)  # 1 mm into both posts' side faces
     down = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"], insertion_dir=(0, 0, -1))
     assert not down.ok
