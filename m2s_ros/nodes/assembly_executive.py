@@ -62,8 +62,9 @@ PARAMS = (
               "not take is backed off and inserted again at offsets across the insertion axis (rings of 6, 12, ...), "
               "as a compliant insertion finds its hole; only the world's yes or no is used. 0: no search",
               range=(0.0, 0.02), live=True),
-    ParamSpec("insertion_search_rings", 2, "rings of the insertion search (1 + 6 + 12 tries with 2)", range=(0, 4),
-              live=True),
+    ParamSpec("insertion_search_rings", 3, "rings of the insertion search (1 + 6 + 12 + 18 tries with 3: out to "
+              "21 mm, which with the world's 10 mm capture reaches a slot 31 mm off; the main job's estimate put a "
+              "leg 25.6 mm off, past the 2 rings' reach)", range=(0, 4), live=True),
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
 )
