@@ -293,6 +293,7 @@ class Identifier:
         self.classes: list[ClassModel] = []
         self.load_failures: list[dict[str, str]] = []
         self._expected: dict[str, np.ndarray] = {}
+        self._plates: list[tuple[np.ndarray, np.ndarray, float]] | None = None  # fixture plates, from segment_params
 
     # -- models ---------------------------------------------------------------------------------------------
     def set_bodies(self, specs: list[dict[str, Any]], base_dir: str | None = None) -> None:
@@ -815,12 +816,14 @@ class Identifier:
 
     def _support(self, low_points: np.ndarray) -> float:
         """Height of the fixture top (a rack's plate) under most of these points; 0 (the table) when none."""
+        if self._plates is None:  # once: this runs for every scored hypothesis
+            tops = [(invert(T), np.asarray(ext[:2]) / 2, float(T[2, 3] + ext[2] / 2))
+                    for T, ext in self.segment_params.exclude_boxes]
+            self._plates = [t for t in tops if 0.0 < t[2] < 0.05]  # a plate above the table, not a fin or a stop
         best = 0.0
-        for T, ext in self.segment_params.exclude_boxes:
-            local = transform_points(invert(T), low_points)
-            inside = np.all(np.abs(local[:, :2]) <= ext[:2] / 2, axis=1)
-            top = float(T[2, 3] + ext[2] / 2)
-            if inside.mean() > 0.5 and top < 0.05 and top > best:  # a plate, not a fin or a stop
+        for T_inv, half, top in self._plates:
+            local = transform_points(T_inv, low_points)
+            if top > best and np.mean(np.all(np.abs(local[:, :2]) <= half, axis=1)) > 0.5:
                 best = top
         return best
 
