@@ -123,6 +123,11 @@ class PlacePlan:
         return None if self.retreat is None else self.retreat.q[-1]
 
 
+def _mates(scene: PlanningScene, mating: Sequence[str]) -> set[str]:
+    """The mating parts and everything fastened to them, as far as the scene has them."""
+    return {g for m in mating for g in (m, *scene.group(m)) if g in scene.parts}
+
+
 def _corners(path: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     """Waypoints where the path changes direction (a straight path has two)."""
     keep = [0]
@@ -454,7 +459,7 @@ class MotionPlanner:
                        mating: Sequence[str]) -> np.ndarray | None:
         """Horizontal unit direction from the held part at its target to the centre of its mating parts (and what
         is fastened to them), or None when they are (nearly) straight below it."""
-        mates = {g for m in mating for g in (m, *scene.group(m)) if g in scene.parts}
+        mates = _mates(scene, mating)
         if not mates or held.part not in scene.parts:
             return None
         c_mates = np.vstack([scene.parts[g].world_points() for g in mates]).mean(axis=0)
@@ -483,7 +488,7 @@ class MotionPlanner:
             # Insertion: the held part (and what is fastened to it) may touch its mating parts, and every part
             # fastened to them (a slat laid across a box's end panels mates with the subassembly), and the table
             # when it comes to rest on it.
-            mates = {g for m in mating for g in (m, *scene_c.group(m))}
+            mates = _mates(scene_c, mating)
             allowed = {frozenset((h, g)) for h in (held.part, *scene_c.group(held.part)) for g in mates if h != g}
             body = self._group_body(scene_c, held.part)
             target_pts = transform_points(T_world_mesh_target, body.all_points())
