@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 STALL_CYCLES = 5  # control cycles a guarded move must be held back before it counts as contact
 GUARD_FRACTION = 0.35  # a guarded move watches for contact over its last 35 % of joint travel (an insertion's end)
+CLOSE_CYCLES = 10  # without torques: a lag this many cycles old that the arm has not closed is contact
+FAR_BEHIND = 3.0  # ... when the lag is this many times contact_error: beyond any free tracking of a slow guarded move
 
 
 @dataclass
@@ -51,6 +53,7 @@ class _Job:
     start_lag: float = 0.0  # how far off its first point the arm started (the last move's residual)
     start_torque: np.ndarray | None = None  # joint torques at rest when it started (guarded moves)
     travel: float = 0.0  # largest joint travel of the move (guarded moves)
+    lags: collections.deque = field(default_factory=lambda: collections.deque(maxlen=CLOSE_CYCLES + 1))
 
 
 class ArmController:
@@ -288,7 +291,8 @@ class ArmController:
         contact: a loaded simulator trails every reference, a frozen one stalls, and torque readings spike. `q_ref`,
         `dq_ref`: the reference when `reading` was measured."""
         if np.max(np.abs(job.traj.goal - q_ref)) > GUARD_FRACTION * job.travel:
-            job.stalled = 0  # the part meets its mate only near the goal (its grasp a few mm off)
+            job.stalled = 0
+            job.lags.clear()  # the part meets its mate only near the goal (its grasp a few mm off)
             return False, ""
         lag = float(np.max(np.abs(reading.positions - q_ref)))
         behind = lag > self.contact_error + job.start_lag
@@ -299,7 +303,12 @@ class ArmController:
             dq = reading.velocities
             v2 = float(dq_ref @ dq_ref)
             held_back = float(dq @ dq_ref) < 0.25 * v2 if v2 > 1e-8 else float(np.max(np.abs(dq))) < 1e-3
-            hit, what = behind and held_back, f"{lag:.4f} rad behind"
+            # pressed on a surface the arm chatters and its other joints give way, so velocities alone can miss
+            # contact: far behind, and not closing that lag over CLOSE_CYCLES, is contact too
+            job.lags.append(lag)
+            far = lag > FAR_BEHIND * (self.contact_error + job.start_lag)
+            not_closing = len(job.lags) == job.lags.maxlen and lag > job.lags[0] - 0.1 * self.contact_error
+            hit, what = behind and (held_back or (far and not_closing)), f"{lag:.4f} rad behind"
         job.stalled = job.stalled + 1 if hit else 0
         return job.stalled >= STALL_CYCLES, what
 
