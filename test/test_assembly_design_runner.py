@@ -398,3 +398,45 @@ def test_a_part_that_slipped_in_the_hand_is_seen_again_and_picked_again(tmp_path
     # twice in a row: the step fails with the reason
     twice = _runner(tmp_path, SlippingCell(meshes, design, times=2), meshes, name="twice").run()
     assert twice["steps_done"] == 0 and twice["failed"]["reason"].startswith("grasp_slipped")
+
+
+class SlidLegCell(DesignCell):
+    """Perception that, once a leg is fastened, registers it slid 100 mm along its own length (as an edge-on slat
+    whose end hides behind a panel is); `compare` scores the hypotheses as the test says the image would."""
+
+    def __init__(self, meshes, design, image_prefers_fastened: bool):
+        super().__init__(meshes, design)
+        self.prefers_fastened = image_prefers_fastened
+        self.compared: list[int] = []
+
+    def locate(self, bodies):
+        out = super().locate(bodies)
+        for b in bodies:
+            if b.id in out and any(c == f"fasten {b.id} p0" for c in self.calls) and len(b.parts) == 1:
+                axis = out[b.id][:3, :3] @ np.array([0.0, 0.0, 1.0])  # the leg's length (z of its lying frame)
+                out[b.id] = make_pose(0.1 * axis) @ out[b.id]
+        return out
+
+    def compare(self, body, poses):
+        self.compared.append(len(poses))
+        fastened, detected = ({"score": 900.0, "n_points": 600}, {"score": 400.0, "n_points": 300})
+        if not self.prefers_fastened:
+            fastened, detected = detected, fastened
+        return [{**fastened, "fitness": 0.9, "seen_through": 0.01}, {**detected, "fitness": 0.8, "seen_through": 0.1}]
+
+
+@pytest.mark.parametrize("prefers_fastened", [True, False])
+def test_a_fastened_part_detected_slid_is_kept_only_when_the_image_prefers_where_it_was_fastened(
+        tmp_path, meshes, design, prefers_fastened):
+    cell = SlidLegCell(meshes, design, prefers_fastened)
+    r = _runner(tmp_path, cell, meshes)
+    if prefers_fastened:
+        r.run_step(r.steps[0], 3)
+        events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+        kept = [e for e in events if e["event"] == "verify_compared"]
+        assert len(kept) == 2 and all(e["detected_mm"] > 90 for e in kept)
+    else:
+        with pytest.raises(StepFailure) as e:
+            r.run_step(r.steps[0], 3)
+        assert e.value.reason == "verify_failed" and "the image prefers that" in e.value.message
+    assert cell.compared and all(n == 2 for n in cell.compared)  # the fastened pose and the detection, one image

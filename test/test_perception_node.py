@@ -156,3 +156,25 @@ def test_locate_finds_a_body_near_its_prior_and_refuses_an_unknown_one(cell, sce
     with pytest.raises(JsonServiceError) as e:
         cell.call_json("/perception/locate", {"body": "no_such_body", "prior": pose_to_json(truth)}, timeout=30.0)
     assert e.value.code == "unknown_body"
+
+
+def test_compare_scores_where_a_body_is_above_where_it_is_not(cell, scene) -> None:
+    """The verification's hypothesis test: on one image, the body at its true pose explains the image better than
+    slid along its length or put where nothing is; each score in the request's order."""
+    from m2s_ros.core.geometry import make_pose, pose_to_json
+    from m2s_ros.core.schemas import validate
+
+    stick = scene["specs"][0]["id"]
+    cell.call_json("/perception/detect", {"bodies": scene["specs"], "publish": False}, timeout=60.0)
+    truth = scene["layout"][stick]
+    import trimesh
+    v = np.asarray(trimesh.load(scene["specs"][0]["meshes"][0]["path"], force="mesh").vertices)
+    axis = truth[:3, :3] @ np.eye(3)[int(np.argmax(np.ptp(v, axis=0)))]  # the stick's length, in the world
+    slid = make_pose(0.05 * axis) @ truth
+    away = make_pose((0.0, 0.0, 0.3)) @ truth  # in the air above it: nothing there
+    reply = cell.call_json("/perception/compare", {"body": stick, "poses": [pose_to_json(T) for T in
+                                                                              (truth, slid, away)]}, timeout=60.0)
+    validate(reply, "compare_result")
+    at, sl, aw = reply["scores"]
+    assert at["score"] > sl["score"] > aw["score"], reply
+    assert at["n_points"] >= 80 and aw["n_points"] == 0

@@ -254,3 +254,18 @@ def test_fasten_to_world_holds_in_the_air(world, box_mesh):
     world.unfasten("f", "table")
     world.step(240)
     assert world.part_pose("f")[2, 3] < 0.05
+
+
+def test_arm_contacts_say_what_a_stalled_arm_presses_on(world, cell, box_mesh):
+    """The world's account of a stall: an arm driven into the table reports the table, with the link and a force;
+    an arm in free space reports nothing."""
+    home = cell.arms["left_arm"].home
+    world.step(60)
+    assert world.arm_contacts("left_arm") == []
+    into = home + np.array([0.1, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
+    world.set_joint_targets("left_arm", into)
+    world.step(480)
+    touched = world.arm_contacts("left_arm")
+    assert touched and touched[0]["touches"] == "table" and touched[0]["force_n"] > 1.0, touched
+    assert touched[0]["link"].startswith("left_arm/")
+    assert world.arm_contacts("right_arm") == []

@@ -131,8 +131,10 @@ class RosCellPort:
                 self.record.event("move_replanned", arm=arm, reason=e.message)
                 time.sleep(1.0)
 
-    def _execute(self, arm: str, trajectory: dict[str, Any], guarded: bool = False) -> dict[str, Any]:
-        """Run a trajectory on `arm`; `guarded` (an insertion): the arm stops and holds where it meets resistance."""
+    def _execute(self, arm: str, trajectory: dict[str, Any], guarded: bool = False, phase: str = "move"
+                 ) -> dict[str, Any]:
+        """Run a trajectory on `arm`; `guarded` (an insertion): the arm stops and holds where it meets resistance.
+        `phase` (carry, insert, ...) names the move in a failure."""
         req: dict[str, Any] = {"trajectory": trajectory}
         if guarded:
             req["guarded"] = True
@@ -141,10 +143,23 @@ class RosCellPort:
         except JsonServiceError as e:
             if self.node.cancel_requested():
                 raise Cancelled() from e
-            # kept for diagnosis: what the arm was asked to follow, and the scene it was planned in
+            # kept for diagnosis: what the arm was asked to follow, and what the world says it pressed on
+            touched = self._touching(arm)
             self.record.path(f"failed_trajectory_{arm}.json").write_text(json.dumps(
-                {"arm": arm, "error": {"code": e.code, "message": e.message}, "trajectory": trajectory}))
-            raise StepFailure("execution_failed", f"{arm}: {e.code}: {e.message}") from e
+                {"arm": arm, "phase": phase, "error": {"code": e.code, "message": e.message}, "contacts": touched,
+                 "trajectory": trajectory}))
+            seen = "; ".join(f"{c['link']} on {c['touches']} ({c['force_n']:.0f} N)" for c in touched[:2])
+            raise StepFailure("execution_failed", f"{arm} ({phase}): {e.code}: {e.message}"
+                              + (f"; pressing: {seen}" if seen else "")) from e
+
+    def _touching(self, arm: str) -> list[dict[str, Any]]:
+        """The simulator's contacts of `arm` now (none on hardware, or when the simulator does not answer)."""
+        if self.hardware:
+            return []
+        try:
+            return list((self._json("/sim/status", {}, timeout=5.0).get("contacts") or {}).get(arm, []))
+        except JsonServiceError:
+            return []
 
     def _gripper(self, arm: str, close: bool) -> None:
         req = SetBool.Request()
@@ -201,6 +216,19 @@ class RosCellPort:
         self.poses.update(out)
         self.expected.update(out)
         return out
+
+    def compare(self, body: Body, poses: list[np.ndarray]) -> list[dict[str, Any]] | None:
+        """How well `body` at each pose explains one depth image (perception's score, no fitting); None in oracle
+        mode or when perception cannot say."""
+        if self.job.perception == "oracle":
+            return None
+        try:
+            rep = self._json("/perception/compare", {"body": body.id, "poses": [pose_to_json(T) for T in poses]},
+                             timeout=60.0)
+        except JsonServiceError as e:
+            self.record.event("compare_failed", body=body.id, reason=f"{e.code}: {e.message}")
+            return None
+        return list(rep["scores"])
 
     def expect(self, body_id: str, T_world: np.ndarray) -> None:
         """Where the body is now by what the cell did to it (set down, fastened): perception's hypothesis next time,
@@ -280,12 +308,12 @@ class RosCellPort:
             except JsonServiceError as e:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"pick {body.id} with {arm}: {e.message}") from e
         self._gripper(arm, False)
-        self._execute(arm, self._trajectory(plan, "approach"))
-        self._execute(arm, self._trajectory(plan, "grasp"))
+        self._execute(arm, self._trajectory(plan, "approach"), phase="approach")
+        self._execute(arm, self._trajectory(plan, "grasp"), phase="grasp")
         self._gripper(arm, True)
         self.held[arm] = body.id
         self.arm_of[body.id] = arm
-        self._execute(arm, self._trajectory(plan, "lift"))
+        self._execute(arm, self._trajectory(plan, "lift"), phase="lift")
         self.node.object_in_tool[arm] = plan["object_in_tool"]
         self.seen_in_hand.pop(body.id, None)
         lay = self.poses.get(body.id)
@@ -313,8 +341,8 @@ class RosCellPort:
             self.retreat.pop(arm, None)
             self.release(arm)
             return
-        self._execute(arm, self._trajectory(plan, "carry"))
-        self._execute(arm, self._trajectory(plan, "insert"))
+        self._execute(arm, self._trajectory(plan, "carry"), phase="carry")
+        self._execute(arm, self._trajectory(plan, "insert"), phase="insert")
         self.retreat[arm] = self._trajectory(plan, "retreat")
         self.release(arm)
 
@@ -368,14 +396,15 @@ class RosCellPort:
             except JsonServiceError as e:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
         self.placed_grasp[arm] = plan.get("object_in_tool")
-        self._execute(arm, self._trajectory(plan, "carry"))
+        self._execute(arm, self._trajectory(plan, "carry"), phase="carry")
         insert = self._trajectory(plan, "insert")
         if insert:
             # guarded (guarded_insertion): a part that meets its mate early (its grasp a few mm off) rests there for
             # the world's judgement instead of being pressed on
-            res = self._execute(arm, insert, guarded=self.node.guarded_insertion)
+            res = self._execute(arm, insert, guarded=self.node.guarded_insertion, phase="insert")
             if res.get("contact"):
-                self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""))
+                self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""),
+                                  touching=self._touching(arm)[:3])
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
     def reinsert(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
@@ -392,13 +421,13 @@ class RosCellPort:
                 raise StepFailure(_PLAN_REASONS.get(e.code, e.code), f"re-insert {body.id} with {arm}: {e.message}") \
                     from e
             try:
-                self._execute(arm, self._trajectory(plan, "carry"))
+                self._execute(arm, self._trajectory(plan, "carry"), phase="carry")
                 break
             except StepFailure as e:  # planned from a state the driver had already left: once more
                 if attempt or "trajectory_discontinuity" not in e.message:
                     raise
                 time.sleep(0.5)
-        self._execute(arm, self._trajectory(plan, "insert"))
+        self._execute(arm, self._trajectory(plan, "insert"), phase="insert")
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
     def _sim_id(self, body_id: str) -> str:
@@ -468,7 +497,7 @@ class RosCellPort:
         self.held.pop(arm, None)
         retreat = self.retreat.pop(arm, None)
         if retreat:
-            self._execute(arm, retreat)
+            self._execute(arm, retreat, phase="retreat")
         self.clear_view([arm])
 
     def go_home(self, arm: str) -> None:

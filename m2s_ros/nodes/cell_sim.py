@@ -478,10 +478,11 @@ class CellSimNode(M2SNode):
         with self.lock:
             held = {name: a.hold_part for name, a in self.world.arms.items() if a.hold_part}
             parts = list(self.world.parts)
+            contacts = {name: self.world.arm_contacts(name) for name in self.world.arms}
         return {"sim_time": self.world.sim_time, "wall_time": time.monotonic() - self._t_wall0,
                 "real_time_factor": float(rtf), "physics_hz": self.physics_hz, "real_time": self.real_time,
                 "steps": int(self.world.steps), "overruns": int(self.overruns), "render_ms": float(self.render_ms),
-                "parts": parts, "held": held}
+                "parts": parts, "held": held, "contacts": contacts}
 
     def health(self) -> tuple[bool, str]:
         return (self._thread.is_alive(), "stepping" if self._thread.is_alive() else "physics thread died")

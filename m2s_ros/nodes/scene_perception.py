@@ -93,6 +93,7 @@ class ScenePerceptionNode(M2SNode):
         self.pub_image = self.create_publisher(Image, "/scene/labeled_image", QOS_LATCHED)
         self.json_service("/perception/detect", "detect_request", self.on_detect, response_schema="scene_parts")
         self.json_service("/perception/locate", "locate_request", self.on_locate, response_schema="locate_result")
+        self.json_service("/perception/compare", "compare_request", self.on_compare, response_schema="compare_result")
         self.create_service(Trigger, "/perception/capture", self.on_capture, callback_group=self.cb_group)
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
@@ -207,6 +208,18 @@ class ScenePerceptionNode(M2SNode):
                                            float(req.get("max_shift_m", 0.03)))
         self.get_logger().info(f"locate {req['body']}: {found.to_json()}")
         return {"schema": "locate_result", "body": req["body"], **found.to_json(),
+                "seconds": round(time.perf_counter() - t0, 3)}
+
+    def on_compare(self, req: dict[str, Any]) -> dict[str, Any]:
+        if self.bodies is None or req["body"] not in {b["id"] for b in self.bodies}:
+            raise JsonServiceError("unknown_body", f"{req['body'][:64]!r} is not a body of the last /perception/detect")
+        poses = [check_pose(x, f"poses[{i}]", max_offset=5.0) for i, x in enumerate(req["poses"])]
+        with self._detect_lock:
+            t0 = time.perf_counter()
+            self.identifier.set_bodies(self.bodies)
+            depth, _rgb, K, _seg = self._fresh_frame(time.monotonic())
+            scores = self.identifier.compare(depth, K, self.T_world_optical, req["body"], poses)
+        return {"schema": "compare_result", "body": req["body"], "scores": scores,
                 "seconds": round(time.perf_counter() - t0, 3)}
 
     def on_capture(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:

@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 # the `noisy` pose source: ground truth moved by this much per part (a check that wrong poses are never counted)
 NOISY_POSITION = 0.05  # m, at the part's centre
 NOISY_ANGLE = float(np.radians(20.0))
+MIN_CONFIRM_POINTS = 80  # scene points a fastened part must explain where the world put it (perception's min_inliers)
 # a try of the insertion search that cannot be planned is skipped, not the end of the step
 PLAN_FAILURES = frozenset({"no_path", "no_ik", "no_grasp", "no_straight_path", "straight_path_in_collision",
                            "trajectory_limits"})
@@ -103,6 +104,8 @@ class CellPort(Protocol):
 
     def release(self, arm: str) -> None: ...
 
+    # optional: `compare(body, [T_world, ...])` -> per pose {score, n_points, fitness, seen_through} on one image
+    # (perception's score with no fitting: a test of hypotheses, for verification), or None
     # optional: `reinsert(arm, body, T_world_target)` backs the held, inserted part off its mate, moves it across and
     # inserts it again at T_world_target (a try of the insertion search)
 
@@ -493,12 +496,12 @@ class AssemblyRunner:
             self.record.event("verify_unseen", step=k, part=c.id)
         elif dp > 2 * self.tol_pos or da > 2 * self.tol_ang:  # perception noise on top of the capture range
             twin = self._twin_at(c, base, T_world_base, now[c.id])
-            if twin is None:
-                raise StepFailure("verify_failed", f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg "
-                                  f"from where it was fastened")
-            # perception cannot tell identical parts apart: what it called c is c's twin, already in the base, where
-            # the twin was fastened; the world's verdict on c stands
-            self.record.event("verify_twin", step=k, part=c.id, seen_as=twin, error_mm=round(dp * 1000, 1))
+            if twin is not None:
+                # perception cannot tell identical parts apart: what it called c is c's twin, already in the base,
+                # where the twin was fastened; the world's verdict on c stands
+                self.record.event("verify_twin", step=k, part=c.id, seen_as=twin, error_mm=round(dp * 1000, 1))
+            else:
+                self._verify_there(k, c, achieved, now[c.id], dp, da)
         elif len(c.parts) == 1 and not judged.get("search_tries") and self.search_step > 0:
             # in at the first try, but seen some mm from its target: the step's next parts share that error (the
             # base's pose, the drawing's), so their search starts there
@@ -573,6 +576,25 @@ class AssemblyRunner:
                 raise first
             judged = {**judged, "search_tries": tries}
         return judged
+
+    def _verify_there(self, k: int, c: Body, achieved: np.ndarray, T_seen: np.ndarray, dp: float, da: float
+                      ) -> None:
+        """The scene's detection put `c` far from where the world fastened it. A part among its mates can be
+        registered slid along a direction the image does not fix (a slat whose end hides behind the end panel), so
+        the two hypotheses are scored against one image (the port's `compare`): where the world fastened it stands
+        when it explains the image at least as well as the detection, with enough of it seen."""
+        seen = f"{c.id} seen {dp * 1000:.0f} mm / {np.degrees(da):.1f} deg from where it was fastened"
+        compare = getattr(self.port, "compare", None)
+        scores = compare(c, [achieved, T_seen]) if compare else None
+        if not scores:
+            raise StepFailure("verify_failed", seen)
+        there, det = scores
+        if there["n_points"] < MIN_CONFIRM_POINTS or there["score"] < det["score"]:
+            raise StepFailure("verify_failed", f"{seen}; the image prefers that (score {det['score']:.0f} against "
+                              f"{there['score']:.0f} where it was fastened, {there['n_points']} points there)")
+        self.record.event("verify_compared", step=k, part=c.id, detected_mm=round(dp * 1000, 1),
+                          score_fastened=round(there["score"], 1), score_detected=round(det["score"], 1),
+                          points_fastened=there["n_points"])
 
     def _twin_at(self, c: Body, base: Body, T_world_base: np.ndarray, T_seen: np.ndarray) -> str | None:
         """The part of `base` identical to one-part body `c` whose place `c` was seen at (centroids within the

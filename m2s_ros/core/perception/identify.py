@@ -383,6 +383,24 @@ class Identifier:
             out.T_world_body, out.reason = None, f"{1e3 * shift:.1f} mm from the expected pose"
         return out
 
+    def compare(self, depth: np.ndarray, K: np.ndarray, T_world_optical: np.ndarray, body_id: str,
+                poses: list[np.ndarray]) -> list[dict[str, Any]]:
+        """How well body `body_id` at each of `poses` (T_world_body) explains one depth image, with no fitting: the
+        detector's render-and-compare score, the scene points it explains and the share of it seen through. A test
+        of hypotheses (is the part where the world fastened it, or where a detection slid it?)."""
+        body = next((b for b in self.bodies if b.id == body_id), None)
+        if body is None:
+            raise KeyError(body_id)
+        cm = self.classes[body.shape_class]
+        _c, fg, d = segment_scene(depth, K, T_world_optical, self.segment_params)
+        obs = Observation(d, K, T_world_optical)
+        out = []
+        for T in poses:
+            h = self._score(cm, fg.points, _repcanon_pose(T, body), obs, cm.proj_points, self.params.image_scale)
+            out.append({"score": float(h.score) if np.isfinite(h.score) else -1e9, "n_points": int(h.n_inliers),
+                        "fitness": round(float(h.fitness), 4), "seen_through": round(float(h.violation_frac), 4)})
+        return out
+
     def _snap_to_slots(self, dets: list[Detection], fg: SceneCloud) -> None:
         """A board registered standing in a rack slot takes the pose the slot holds it in (fixtures.py)."""
         from m2s_ros.core.perception.fixtures import snap_to_slot

@@ -218,6 +218,38 @@ class CellWorld:
                                    [by_name[n] for n in GRIPPER_JOINTS], links)
         self._home_all()
 
+    def _name_of(self, uid: int, link: int) -> str:
+        """A readable name for a body and link of the world (for contact reports)."""
+        if uid == self.table_uid:
+            return "table"
+        if uid == self.floor_uid:
+            return "floor"
+        if uid in self.fixture_uids:
+            return f"fixture{self.fixture_uids.index(uid)}"
+        for a in self.arms.values():
+            if a.uid == uid:
+                link_name = next((n for n, j in a.links.items() if j == link), "base")
+                return f"{a.name}/{link_name}"
+        part = next((x.id for x in self.parts.values() if x.uid == uid), None)
+        return part or f"body{uid}"
+
+    def arm_contacts(self, arm: str, min_force: float = 1.0) -> list[dict[str, Any]]:
+        """What the arm (its links, and the part it holds) presses on now, strongest first: the world's account of
+        why an arm stalled. Contacts between the held part and the gripper are left out (that is the grasp)."""
+        a = self._arm(arm)
+        c = self.client
+        mine = [(a.uid, None)] + ([(self.parts[a.hold_part].uid, a.hold_part)] if a.hold_part in self.parts else [])
+        out: dict[tuple[str, str], float] = {}
+        for uid, held in mine:
+            for cp in p.getContactPoints(bodyA=uid, physicsClientId=c):
+                other, link_a, link_b, force = cp[2], cp[3], cp[4], float(cp[9])
+                if other == a.uid or force < min_force:
+                    continue  # the arm's own links, or the held part on its gripper
+                key = (held or self._name_of(uid, link_a), self._name_of(other, link_b))
+                out[key] = out.get(key, 0.0) + force
+        return [{"link": k[0], "touches": k[1], "force_n": round(f, 1)}
+                for k, f in sorted(out.items(), key=lambda kv: -kv[1])]
+
     def _build_fixtures(self) -> list[int]:
         """The board racks (static boxes from the config). Not parts: segmentation -1, like the table."""
         uids = []
