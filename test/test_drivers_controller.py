@@ -176,3 +176,26 @@ def test_guarded_move_holds_where_it_meets_the_table(rig, torques):
     with lock:
         q_b = world.joint_states("left_arm").positions.copy()
     assert abs(q_b[1] - q_a[1]) < 1e-3  # and holds there: no further push towards the goal
+
+
+def test_a_guarded_move_held_short_unread_holds_where_it_was_stopped(rig):
+    """Resisted in a way the stall test does not read (here it reads nothing), a guarded move does not end as a
+    failure pressing on: after the settle time it holds where it stands and reports contact."""
+    world, lock, ctl = rig
+    above = ARM.home + np.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.0])
+    assert ctl.execute(smooth(ARM.home, above, T=4.0, n=21)).ok
+    ctl._stalled = lambda *a: (False, "")
+    into_table = ARM.home + np.array([0.1, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
+    r = ctl.execute(smooth(above, into_table, T=4.0, n=21), guarded=True)
+    assert r.ok and r.contact and "short of the goal" in r.message and r.final_error > ctl.goal_tolerance, r
+    time.sleep(0.3)
+    with lock:
+        q_a = world.joint_states("left_arm").positions.copy()
+    time.sleep(0.3)
+    with lock:
+        q_b = world.joint_states("left_arm").positions.copy()
+    assert np.max(np.abs(q_b - q_a)) < 1e-3  # it holds where it was stopped
+    r = ctl.execute(smooth(q_b, above, T=3.0, n=16))  # and it moves off again
+    assert r.ok, r
+    r = ctl.execute(smooth(above, into_table, T=4.0, n=21))  # unguarded, the same move is a failure
+    assert not r.ok and "goal not reached" in r.message

@@ -282,6 +282,12 @@ class ArmController:
                 return
             job.settle_since = job.settle_since or now
             if now - job.settle_since > self.settle_timeout:
+                if job.guarded:  # held short all along (met early, or too gently to read): hold there, not press on
+                    self.tracker.reset(reading.positions)
+                    self.backend.send_joint_setpoint(reading.positions, np.zeros_like(reading.positions))
+                    self._finish(True, f"stopped on contact (held {err:.4f} rad short of the goal for "
+                                       f"{self.settle_timeout:.1f} s)", contact=True)
+                    return
                 self._finish(False, f"goal not reached within {self.settle_timeout:.1f} s (error {err:.4f} rad)")
 
     def _stalled(self, job: _Job, q_ref: np.ndarray, dq_ref: np.ndarray, reading: JointReading) -> tuple[bool, str]:
