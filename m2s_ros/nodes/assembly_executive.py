@@ -402,6 +402,10 @@ class RosCellPort:
             # guarded (guarded_insertion): a part that meets its mate early (its grasp a few mm off) rests there for
             # the world's judgement instead of being pressed on
             res = self._execute(arm, insert, guarded=self.node.guarded_insertion, phase="insert")
+            if not res.get("contact") and not self.hardware:
+                touching = [t for t in self._touching(arm) if t["link"] == body.id]
+                if touching:  # in to its goal, yet pressing on something (a part that turned in the hand)
+                    self.record.event("insert_touching", body=body.id, arm=arm, touching=touching[:3])
             if res.get("contact"):
                 self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""),
                                   touching=self._touching(arm)[:3])

@@ -570,7 +570,10 @@ class AssemblyRunner:
                 break
             if found is not None:  # the step's next parts share the base's pose (and its error): tried first
                 self._step_correction = found
-            self.record.event("insertion_search", step=k, body=c.id, tries=tries, found=found is not None,
+            # the world's first refusal, for the record only (the search uses nothing but yes or no)
+            refused = {f"first_{key}": first.details[key] for key in ("position_error", "angle_error")
+                       if first.details and first.details.get(key) is not None}
+            self.record.event("insertion_search", step=k, body=c.id, tries=tries, found=found is not None, **refused,
                               **({"offset_mm": [round(1e3 * float(v), 1) for v in found]} if found is not None else {}))
             if judged is None:
                 raise first
