@@ -231,6 +231,8 @@ def base_requests(cell: CellConfig, stage: Path) -> dict[str, dict[str, Any]]:
         "/motion_planner/plan_place": {"arm": "left_arm", "part": "rb_box", "target_pose": pose,
                                        "register": False},
         "/perception/detect": {"bodies": [{"id": "rb_box", "meshes": [{"path": str(box)}]}], "publish": False},
+        "/perception/locate": {"body": "rb_box", "prior": pose, "max_shift_m": 0.03},
+        "/perception/compare": {"body": "rb_box", "poses": [pose, pose]},
         "/manual_planner/plan": {"item": "Chair/tobias", "backend": "annotated", "publish": False,
                                  "scene_image": str(png)},
         "/pose_estimator/estimate": {"image": {"path": str(png)}, "components": [{"id": "a", "points": pts},

@@ -152,6 +152,20 @@ class RosCellPort:
             raise StepFailure("execution_failed", f"{arm} ({phase}): {e.code}: {e.message}"
                               + (f"; pressing: {seen}" if seen else "")) from e
 
+    def _execute_joined(self, arm: str, trajectory: dict[str, Any] | None, phase: str) -> None:
+        """A segment that follows another of the same plan: when the driver refuses it because the arm is not where
+        it starts (the segment before ended elsewhere), the arm is moved there on a planned path, once, and it runs."""
+        if not trajectory:
+            return
+        try:
+            self._execute(arm, trajectory, phase=phase)
+        except StepFailure as e:
+            if "trajectory_discontinuity" not in e.message:
+                raise
+            self.record.event("segment_rejoined", arm=arm, phase=phase, reason=e.message)
+            self._go(arm, trajectory["points"][0]["positions"])
+            self._execute(arm, trajectory, phase=phase)
+
     def _touching(self, arm: str) -> list[dict[str, Any]]:
         """The simulator's contacts of `arm` now (none on hardware, or when the simulator does not answer)."""
         if self.hardware:
@@ -309,7 +323,7 @@ class RosCellPort:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"pick {body.id} with {arm}: {e.message}") from e
         self._gripper(arm, False)
         self._execute(arm, self._trajectory(plan, "approach"), phase="approach")
-        self._execute(arm, self._trajectory(plan, "grasp"), phase="grasp")
+        self._execute_joined(arm, self._trajectory(plan, "grasp"), "grasp")
         self._gripper(arm, True)
         self.held[arm] = body.id
         self.arm_of[body.id] = arm
@@ -401,8 +415,8 @@ class RosCellPort:
         if insert:
             # guarded (guarded_insertion): a part that meets its mate early (its grasp a few mm off) rests there for
             # the world's judgement instead of being pressed on
-            res = self._execute(arm, insert, guarded=self.node.guarded_insertion, phase="insert")
-            if not res.get("contact") and not self.hardware:
+            res = self._insert(arm, body, insert)
+            if not res.get("contact") and not res.get("blocked") and not self.hardware:
                 touching = [t for t in self._touching(arm) if t["link"] == body.id]
                 if touching:  # in to its goal, yet pressing on something (a part that turned in the hand)
                     self.record.event("insert_touching", body=body.id, arm=arm, touching=touching[:3])
@@ -431,8 +445,19 @@ class RosCellPort:
                 if attempt or "trajectory_discontinuity" not in e.message:
                     raise
                 time.sleep(0.5)
-        self._execute(arm, self._trajectory(plan, "insert"), phase="insert")
+        self._insert(arm, body, self._trajectory(plan, "insert"))
         self.retreat[arm] = self._trajectory(plan, "retreat")
+
+    def _insert(self, arm: str, body: Body, insert: dict[str, Any]) -> dict[str, Any]:
+        """The insertion move. One that stops short of its goal, pressing on (the part met its mate or the base a
+        few mm off), is no failure of the arm: the world judges where the part is, and the search may follow."""
+        try:
+            return self._execute(arm, insert, guarded=self.node.guarded_insertion, phase="insert")
+        except StepFailure as e:
+            if "goal_not_reached" not in e.message:
+                raise
+            self.record.event("insert_blocked", body=body.id, arm=arm, message=e.message)
+            return {"blocked": True, "message": e.message}
 
     def _sim_id(self, body_id: str) -> str:
         """The simulator's name for a body: identical parts may be told apart differently by perception."""
