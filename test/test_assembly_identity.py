@@ -116,3 +116,27 @@ def test_a_twin_seen_where_another_id_is_expected_takes_that_id_not_the_unseen_o
     out = identity.resolve_identities(seen, expected, [[1, 2, 3]], meshes, single=["p1", "p2", "p3"])
     assert set(out) == {"p2", "p3"}
     assert np.allclose(out["p2"], seen["p1"]) and np.allclose(out["p3"], seen["p3"])
+
+
+def test_jumped_bodies_are_measured_at_their_first_parts_centroid():
+    from m2s_ros.core.assembly.runner import Body
+
+    meshes = {0: _leg((0.3, 0.0, 0.1)), 1: _leg((-0.3, 0.0, 0.1))}
+    grown = Body("p0", [0, 1], {0: np.eye(4), 1: np.eye(4)})
+    alone = Body("p1", [1], {1: np.eye(4)})
+    expected = {"p0": np.eye(4), "p1": np.eye(4)}
+    # p0 turned half a turn about its frame's origin: its frame moved 0 mm, its first part's centroid 0.6 m
+    turned = pose_from_rpy([0.0, 0.0, 0.0], [0.0, 0.0, np.pi])
+    seen = {"p0": turned, "p1": make_pose((0.04, 0.0, 0.0))}
+    out = identity.jumped([grown, alone], seen, expected, meshes)
+    assert set(out) == {"p0"} and abs(out["p0"] - 0.6) < 1e-9  # p1 moved 40 mm: below the 50 mm jump
+    assert identity.jumped([alone], {"p1": make_pose((0.06, 0.0, 0.0))}, expected, meshes) == {"p1": 0.06}
+    assert identity.jumped([alone], {}, expected, meshes) == {}  # not seen: nothing to test
+
+
+def test_a_belief_holds_only_where_the_image_explains_it_at_least_as_well():
+    assert identity.hypothesis_holds({"score": 500.0, "n_points": 300}, {"score": 400.0, "n_points": 900})
+    assert identity.hypothesis_holds({"score": 400.0, "n_points": 300}, {"score": 400.0, "n_points": 300})
+    assert not identity.hypothesis_holds({"score": 399.0, "n_points": 300}, {"score": 400.0, "n_points": 300})
+    # nothing there: a belief with too few points explained never stands, however poorly the detection scores
+    assert not identity.hypothesis_holds({"score": 10.0, "n_points": 20}, {"score": -5000.0, "n_points": 0})

@@ -55,6 +55,9 @@ PARAMS = (
     ParamSpec("look_in_hand", True, "after each lift, look for the held part with the camera (/perception/locate) "
               "and plan its place from where it sits in the hand: the grasp moves it and perception had it a few mm "
               "off; not seen or not confirmed: the planned grasp is kept", live=True),
+    ParamSpec("above_target_max_turn", 2.0, "deg: at the end of the carry, above its target, the held part is looked "
+              "at again (look_in_hand); turned in the hand further than this since the lift (it met something on the "
+              "way), its insertion is planned again from the grasp as seen", range=(0.2, 45.0), live=True),
     ParamSpec("in_hand_max_shift", 0.008, "m: a part seen in the hand further than this from where the pick put it "
               "has slipped: it is set back down where it lay and picked again (once)", range=(0.001, 0.05),
               live=True),
@@ -227,8 +230,26 @@ class RosCellPort:
             out = identity.resolve_identities(
                 out, self.expected, self.equivalence, self.prepared.item.meshes,
                 single=[b.id for b in self.bodies.values() if len(b.parts) == 1])
+            out = self._unjumped(bodies, out)
         self.poses.update(out)
         self.expected.update(out)
+        return out
+
+    def _unjumped(self, bodies: list[Body], seen: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A body detected far from where it was last seen or put (two boards of one size can trade clusters: the
+        box's bottom, half hidden by its end panel, took the other panel's place in its rack) keeps its expected
+        pose when, on one image, that explains the image at least as well as the detection."""
+        out = dict(seen)
+        by_id = {b.id: b for b in bodies}
+        for bid, far in identity.jumped(bodies, seen, self.expected, self.prepared.item.meshes).items():
+            scores = self.compare(by_id[bid], [self.expected[bid], seen[bid]])
+            if not scores:
+                continue
+            kept = identity.hypothesis_holds(*scores)
+            self.record.event("detection_jump", body=bid, jump_mm=round(1e3 * far, 1), kept_expected=kept,
+                              score_expected=round(scores[0]["score"], 1), score_detected=round(scores[1]["score"], 1))
+            if kept:
+                out[bid] = self.expected[bid].copy()
         return out
 
     def compare(self, body: Body, poses: list[np.ndarray]) -> list[dict[str, Any]] | None:
@@ -411,6 +432,7 @@ class RosCellPort:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
         self.placed_grasp[arm] = plan.get("object_in_tool")
         self._execute(arm, self._trajectory(plan, "carry"), phase="carry")
+        plan = self._look_above_target(arm, body, req, plan)
         insert = self._trajectory(plan, "insert")
         if insert:
             # guarded (guarded_insertion): a part that meets its mate early (its grasp a few mm off) rests there for
@@ -424,6 +446,34 @@ class RosCellPort:
                 self.record.event("insert_contact", body=body.id, arm=arm, message=res.get("message", ""),
                                   touching=self._touching(arm)[:3])
         self.retreat[arm] = self._trajectory(plan, "retreat")
+
+    def _look_above_target(self, arm: str, body: Body, req: dict[str, Any], plan: dict[str, Any]) -> dict[str, Any]:
+        """Above its target, before the insertion: where the held part sits in the hand now. Turned since the lift
+        (it met something on the carry), the insertion is planned again from here with the grasp as seen; the
+        plan to use is returned."""
+        if not self.node.look_in_hand or not plan.get("pre_insert_pose"):
+            return plan
+        try:
+            rep = self._json("/perception/locate", {"body": body.id, "prior": plan["pre_insert_pose"]}, timeout=30.0)
+        except JsonServiceError as e:
+            self.record.event("above_target_not_seen", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
+            return plan
+        fields = {k: rep[k] for k in ("shift_mm", "angle_deg", "n_points", "fitness") if k in rep}
+        if not rep.get("found"):
+            self.record.event("above_target_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
+            return plan
+        turned = float(rep.get("angle_deg", 0.0)) > self.node.above_target_max_turn
+        self.record.event("seen_above_target", body=body.id, arm=arm, replanned=turned, **fields)
+        if not turned:
+            return plan
+        try:
+            again = self._json("/motion_planner/plan_place", {**req, "seen_pose": rep["pose"]}, timeout=60.0)
+        except JsonServiceError as e:
+            self.record.event("above_target_unplannable", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
+            return plan
+        self.placed_grasp[arm] = again.get("object_in_tool")
+        self._execute(arm, self._trajectory(again, "carry"), phase="carry")
+        return again
 
     def reinsert(self, arm: str, body: Body, T_world_target: np.ndarray) -> None:
         """A try of the insertion search: the held part, in contact with its mate, backed off, moved across and
@@ -711,7 +761,8 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
-        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift"):
+        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift",
+                     "above_target_max_turn"):
             if name in values:
                 setattr(self, name, values[name])
 

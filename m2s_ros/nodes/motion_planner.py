@@ -258,6 +258,7 @@ class MotionPlannerNode(M2SNode):
             # the grasp this place was planned with (as seen in the hand, when seen_pose was given): a re-insertion
             # passes it back
             "object_in_tool": {"part": held.part, "T_tool_mesh": pose_to_json(held.T_tool_mesh), "width": held.width},
+            "pre_insert_pose": pose_to_json(self.planner.kin[arm].fk(plan.carry.q[-1]) @ held.T_tool_mesh),
         }
 
     def _srv_move(self, req: dict[str, Any]) -> dict[str, Any]:

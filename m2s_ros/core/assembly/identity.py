@@ -162,3 +162,30 @@ def off_target_details(message: str) -> dict[str, Any]:
     """The measured design error out of the simulator's off_target message (the error reply carries only text)."""
     m = _OFF_TARGET_ERRORS.search(message)
     return {"position_error": float(m.group(1)), "angle_error": float(m.group(2))} if m else {}
+
+
+MIN_CONFIRM_POINTS = 80  # scene points a pose must explain to stand as a hypothesis (perception's min_inliers)
+JUMP_M = 0.05  # a body detected this far from where it was last seen or put is tested against the image
+
+
+def hypothesis_holds(there: Mapping[str, Any], detected: Mapping[str, Any]) -> bool:
+    """Scores of one image (perception's compare) at the pose the cell believes (where the world fastened a part,
+    where it was last seen) and at a detection that disagrees: the belief stands when enough of the image is
+    explained there and at least as well as by the detection."""
+    return int(there["n_points"]) >= MIN_CONFIRM_POINTS and float(there["score"]) >= float(detected["score"])
+
+
+def jumped(bodies: Iterable[Any], seen: Mapping[str, np.ndarray], expected: Mapping[str, np.ndarray],
+           meshes: Mapping[int, trimesh.Trimesh], min_jump: float = JUMP_M) -> dict[str, float]:
+    """Bodies (with `.id`, `.parts`, `.offsets`) detected at least `min_jump` from where they were expected, measured
+    at their first part's centroid: {id: distance}."""
+    out = {}
+    for b in bodies:
+        if b.id in seen and b.id in expected:
+            p = b.parts[0]
+            d = float(np.linalg.norm(part_centre(meshes[p], seen[b.id] @ b.offsets[p])
+                                     - part_centre(meshes[p], expected[b.id] @ b.offsets[p])))
+            if d >= min_jump:
+                out[b.id] = d
+    return out
+

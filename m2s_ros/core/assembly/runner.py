@@ -34,7 +34,6 @@ log = logging.getLogger(__name__)
 # the `noisy` pose source: ground truth moved by this much per part (a check that wrong poses are never counted)
 NOISY_POSITION = 0.05  # m, at the part's centre
 NOISY_ANGLE = float(np.radians(20.0))
-MIN_CONFIRM_POINTS = 80  # scene points a fastened part must explain where the world put it (perception's min_inliers)
 # a try of the insertion search that cannot be planned is skipped, not the end of the step
 PLAN_FAILURES = frozenset({"no_path", "no_ik", "no_grasp", "no_straight_path", "straight_path_in_collision",
                            "trajectory_limits"})
@@ -592,7 +591,7 @@ class AssemblyRunner:
         if not scores:
             raise StepFailure("verify_failed", seen)
         there, det = scores
-        if there["n_points"] < MIN_CONFIRM_POINTS or there["score"] < det["score"]:
+        if not identity.hypothesis_holds(there, det):
             raise StepFailure("verify_failed", f"{seen}; the image prefers that (score {det['score']:.0f} against "
                               f"{there['score']:.0f} where it was fastened, {there['n_points']} points there)")
         self.record.event("verify_compared", step=k, part=c.id, detected_mm=round(dp * 1000, 1),
