@@ -71,6 +71,8 @@ PARAMS = (
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
 )
+ABOVE_MIN_POINTS = 1000  # a look above the target is acted on only with this many points explained ...
+ABOVE_MIN_FITNESS = 0.97  # ... and this fitness (looks after a lift: 1300-7200 points, fitness >= 0.975)
 PERSISTED = ("job", "run_root")  # run-time settings a restarted node gets back (crash-only)
 
 
@@ -462,7 +464,11 @@ class RosCellPort:
         if not rep.get("found"):
             self.record.event("above_target_not_seen", body=body.id, arm=arm, reason=rep.get("reason", ""), **fields)
             return plan
-        turned = float(rep.get("angle_deg", 0.0)) > self.node.above_target_max_turn
+        # above its mates the part's cloud mixes with theirs: in session 10 box slats seen there with 420-890 points
+        # and fitness 0.84-0.97 read 2-12 deg "turned" and then went in at 0.3-2.3 deg as planned; only a look as
+        # clear as one after the lift is acted on
+        clear = int(rep.get("n_points", 0)) >= ABOVE_MIN_POINTS and float(rep.get("fitness", 0.0)) >= ABOVE_MIN_FITNESS
+        turned = clear and float(rep.get("angle_deg", 0.0)) > self.node.above_target_max_turn
         self.record.event("seen_above_target", body=body.id, arm=arm, replanned=turned, **fields)
         if not turned:
             return plan
