@@ -92,6 +92,7 @@ class RosCellPort:
         self._captures = len(list(record.path("steps").glob("detect_*.json")))
         self.retreat: dict[str, dict] = {}
         self.placed_grasp: dict[str, dict | None] = {}  # arm -> the grasp its last place was planned with
+        self.inserted_at: dict[str, tuple[str, np.ndarray, bool]] = {}  # arm -> (body, its last place's target, looked)
         self.held: dict[str, str] = {}
         self._plans: dict[str, tuple[str, dict, dict]] = {}  # body -> (arm, pick plan, place plan)
         self.mating: dict[str, list[str]] = {}  # body -> bodies it may touch at its target (the step's base)
@@ -433,6 +434,7 @@ class RosCellPort:
             except JsonServiceError as e:
                 raise StepFailure(_PLAN_REASONS.get(e.code, "no_path"), f"place {body.id} with {arm}: {e.message}") from e
         self.placed_grasp[arm] = plan.get("object_in_tool")
+        self.inserted_at[arm] = (body.id, T_world_target.copy(), False)
         self._execute(arm, self._trajectory(plan, "carry"), phase="carry")
         plan = self._look_above_target(arm, body, req, plan)
         insert = self._trajectory(plan, "insert")
@@ -488,9 +490,14 @@ class RosCellPort:
                "backoff": float(self.node.insertion_backoff)}
         grasp = self.placed_grasp.get(arm)
         req.update({"object_in_tool": grasp} if grasp and grasp["part"] == body.id else {"part": body.id})
+        seen = self._look_after_refusal(arm, body)
         for attempt in (0, 1):
             try:
-                plan = self._json("/motion_planner/plan_place", req, timeout=60.0)
+                plan = self._json("/motion_planner/plan_place", {**req, **({"seen_pose": seen} if seen else {})},
+                                  timeout=60.0)
+                if seen:
+                    self.placed_grasp[arm] = plan.get("object_in_tool")
+                    seen = None  # the grasp as seen is now the place's grasp
             except JsonServiceError as e:
                 raise StepFailure(_PLAN_REASONS.get(e.code, e.code), f"re-insert {body.id} with {arm}: {e.message}") \
                     from e
@@ -503,6 +510,28 @@ class RosCellPort:
                 time.sleep(0.5)
         self._insert(arm, body, self._trajectory(plan, "insert"))
         self.retreat[arm] = self._trajectory(plan, "retreat")
+
+    def _look_after_refusal(self, arm: str, body: Body) -> dict[str, Any] | None:
+        """Before the search's first try: pressed onto its mate off the hole, a held stick can turn in the fingers
+        (the stool's legs by about 30 deg about their length), and every offset then fails. Looked at where it was
+        to go in, a clear look that finds it turned gives the grasp the search goes on with (as seen, JSON)."""
+        last = self.inserted_at.get(arm)
+        if not self.node.look_in_hand or last is None or last[0] != body.id or last[2]:
+            return None
+        self.inserted_at[arm] = (last[0], last[1], True)  # once per place
+        try:
+            rep = self._json("/perception/locate", {"body": body.id, "prior": pose_to_json(last[1]),
+                                                    "max_shift_m": 0.05}, timeout=30.0)
+        except JsonServiceError as e:
+            self.record.event("refused_not_seen", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
+            return None
+        fields = {k: rep[k] for k in ("shift_mm", "angle_deg", "n_points", "fitness") if k in rep}
+        clear = rep.get("found") and int(rep.get("n_points", 0)) >= ABOVE_MIN_POINTS \
+            and float(rep.get("fitness", 0.0)) >= ABOVE_MIN_FITNESS
+        turned = bool(clear) and float(rep.get("angle_deg", 0.0)) > self.node.above_target_max_turn
+        self.record.event("seen_after_refusal", body=body.id, arm=arm, found=bool(rep.get("found")),
+                          regrasped_as_seen=turned, **fields)
+        return rep["pose"] if turned else None
 
     def _insert(self, arm: str, body: Body, insert: dict[str, Any]) -> dict[str, Any]:
         """The insertion move. One that stops short of its goal, pressing on (the part met its mate or the base a
