@@ -48,6 +48,18 @@ def rig():
     world.close()
 
 
+def _held_still(world, lock, wait: float = 0.3) -> np.ndarray:
+    """The left arm's joints after `wait` and again `wait` later: asserts it did not move between (holding)."""
+    time.sleep(wait)
+    with lock:
+        q_a = world.joint_states("left_arm").positions.copy()
+    time.sleep(wait)
+    with lock:
+        q_b = world.joint_states("left_arm").positions.copy()
+    assert np.max(np.abs(q_b - q_a)) < 1e-3, (q_a, q_b)
+    return q_b
+
+
 def smooth(q0, q1, T=1.0, n=11):
     return cosine_move(ARM.joint_names, q0, q1, T, n)
 
@@ -87,13 +99,8 @@ def test_stop_halts_within_a_cycle(rig):
     th.join(timeout=3)
     assert latency <= 2 * ctl.dt + 0.01  # acted on at the next control cycle
     assert done["r"].stopped and not done["r"].ok and ctl.state == DriverState.STOPPED
-    time.sleep(0.5)
-    with lock:
-        q_a = world.joint_states("left_arm").positions.copy()
-    time.sleep(0.3)
-    with lock:
-        q_b = world.joint_states("left_arm").positions.copy()
-    assert np.max(np.abs(q_b - q_a)) < 1e-3  # holding still, short of the goal
+    time.sleep(0.2)
+    q_b = _held_still(world, lock)  # holding still, short of the goal
     assert abs(q_b[0] - q1[0]) > 0.2
     # and a new trajectory from where it stopped is accepted
     r = ctl.execute(smooth(q_b, ARM.home))
@@ -188,13 +195,7 @@ def test_a_guarded_move_held_short_unread_holds_where_it_was_stopped(rig):
     into_table = ARM.home + np.array([0.1, 1.1, 0.0, 0.0, 0.0, 0.0])  # the tool 4 cm below the table top
     r = ctl.execute(smooth(above, into_table, T=4.0, n=21), guarded=True)
     assert r.ok and r.contact and "short of the goal" in r.message and r.final_error > ctl.goal_tolerance, r
-    time.sleep(0.3)
-    with lock:
-        q_a = world.joint_states("left_arm").positions.copy()
-    time.sleep(0.3)
-    with lock:
-        q_b = world.joint_states("left_arm").positions.copy()
-    assert np.max(np.abs(q_b - q_a)) < 1e-3  # it holds where it was stopped
+    q_b = _held_still(world, lock)  # it holds where it was stopped
     r = ctl.execute(smooth(q_b, above, T=3.0, n=16))  # and it moves off again
     assert r.ok, r
     r = ctl.execute(smooth(above, into_table, T=4.0, n=21))  # unguarded, the same move is a failure
