@@ -547,6 +547,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     nodes = [n.strip() for n in a.nodes.split(",") if n.strip()]
+    if a.faults and a.faults != "all":
+        unknown = sorted({n.strip() for n in a.faults.split(",") if n.strip()} - set(ASSEMBLY_NODES))
+        if unknown:  # found out only after the earlier faults had run (scene_perception: stool_gt runs no camera)
+            ap.error(f"--faults: {', '.join(unknown)} not among the job's cell nodes ({', '.join(ASSEMBLY_NODES)})")
     services = [s.strip() for s in a.services.split(",")] if a.services else None
     if a.count_only:
         stage = REPO_ROOT / "runs" / "robustness" / "count"
