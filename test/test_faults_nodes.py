@@ -98,7 +98,8 @@ def test_snapshot_writes_only_under_the_run_root(cell, outside, tmp_path):
 def test_a_poisoned_scene_is_refused_and_the_last_scene_kept(cell, outside, tmp_path):
     box_v = (np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T * 0.015).tolist()
     part = {"id": "block", "pose": pose_to_json(make_pose([0.3, 0.3, 0.015])), "meshes": [{"vertices": box_v}]}
-    assert cell.call_json("/motion_planner/set_scene", {"parts": [part]}, timeout=30)["parts"] == ["block"]
+    good = cell.call_json("/motion_planner/set_scene", {"parts": [part]}, timeout=30)
+    assert good["parts"] == ["block"] and good["scene_id"]
     e = _err(cell, "/motion_planner/set_scene", {"parts": [part, {**part, "id": "far", "pose": FAR}]})
     assert e["code"] == "outside_workspace"
     bad_mesh = {**part, "id": "m", "meshes": [{"path": str(outside / "secret.obj")}]}
@@ -115,6 +116,7 @@ def test_a_poisoned_scene_is_refused_and_the_last_scene_kept(cell, outside, tmp_
     move = cell.call_json("/motion_planner/plan_move", {"arm": "left_arm", "goal_joints": [0.3, -0.5, -0.7, 0.0, 1.2, 0.0]},
                           timeout=90)
     assert move["segments"][0]["trajectory"]["points"]
+    assert move["scene_id"] == good["scene_id"]  # the plan names the scene it was made in
 
 
 def test_planner_and_perception_read_only_under_their_roots(cell, outside):

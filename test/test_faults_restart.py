@@ -26,6 +26,45 @@ def test_a_new_run_has_state_before_the_first_motion(tmp_path):
     assert not resumed3
 
 
+class _Planner:
+    """A motion planner's replies as the executive sees them; `restart()` forgets the scene, as a kill -9 does."""
+
+    def __init__(self) -> None:
+        self.pid, self.scenes, self.scene_id, self.calls = 1, [], "", []
+
+    def restart(self) -> None:
+        self.pid, self.scene_id = self.pid + 1, ""
+
+    def client(self, service: str):
+        def call(payload, timeout=0.0, resend_s=None):
+            self.calls.append(service)
+            if service.endswith("set_scene"):
+                self.scenes.append(payload)
+                self.scene_id = f"{self.pid}.{len(self.scenes)}"
+                return {"ok": True, "parts": [], "held": {}, "scene_id": self.scene_id}
+            return {"ok": True, "kind": "move", "segments": [], "scene_id": self.scene_id}
+        return SimpleNamespace(call=call)
+
+
+def test_a_restarted_planner_gets_the_scene_again_before_its_plan_is_used(tmp_path):
+    pytest.importorskip("rclpy")
+    from m2s_ros.core.assembly.run_record import RunRecord
+    from m2s_ros.nodes.assembly_executive import RosCellPort
+
+    planner = _Planner()
+    node = SimpleNamespace(hardware=False, json_client_cached=planner.client)
+    port = RosCellPort(node, SimpleNamespace(job=SimpleNamespace(name="j")), RunRecord(tmp_path))
+    port._send_scene({"parts": ["the world as last known"], "held": {}})
+    assert port._json("/motion_planner/plan_move", {"arm": "left_arm"})["scene_id"] == "1.1"
+    assert planner.calls == ["/motion_planner/set_scene", "/motion_planner/plan_move"]
+    planner.restart()  # killed between the scene and the next plan: that plan was made in an empty world
+    rep = port._json("/motion_planner/plan_move", {"arm": "left_arm"})
+    assert rep["scene_id"] == "2.2" and planner.scenes[-1] == planner.scenes[0]
+    assert planner.calls[2:] == ["/motion_planner/plan_move", "/motion_planner/set_scene", "/motion_planner/plan_move"]
+    events = [e for e in port.record.events() if e["event"] == "planner_scene_resent"]
+    assert len(events) == 1 and events[0]["planned_in"] == "" and events[0]["was"] == "1.1"
+
+
 @pytest.mark.integration
 def test_a_job_set_at_run_time_survives_a_restart(tmp_path):
     pytest.importorskip("rclpy")

@@ -23,6 +23,16 @@ class _EchoNode(M2SNode):
         self.json_service("/echo_test/move", "joint_trajectory", self.on_move)
         self.json_subscription("/echo_test/in", "progress", self.received.append)
         self.pub = self.json_publisher("/echo_test/out", "progress", latched=True)
+        self.asked = 0
+        self.json_service("/echo_test/first_is_late", "joint_trajectory", self.on_first_is_late)
+
+    def on_first_is_late(self, req: dict) -> dict:
+        # the first request is answered after 3 s (as if it had been lost with a killed server), later ones at once
+        self.asked += 1
+        n = self.asked
+        if n == 1:
+            time.sleep(3.0)
+        return {"answer": n}
 
     def on_move(self, req: dict) -> dict:
         if len(req["points"]) > 3:
@@ -194,3 +204,19 @@ def test_a_params_file_is_parsed_once_by_rcl_and_read_from_the_parameters(monkey
             node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+def test_an_unanswered_idempotent_request_is_sent_again_and_the_first_answer_taken(echo) -> None:
+    node, client = echo
+    from m2s_ros.ros.framework import JsonClient
+
+    c = JsonClient(client.node, "/echo_test/first_is_late", None)
+    node.asked = 0
+    with pytest.raises(JsonServiceError) as e:  # no resend: the late first answer is not waited for
+        c.call(_traj(1), timeout=1.0)
+    assert e.value.code == "timeout"
+    time.sleep(2.5)
+    node.asked = 0
+    t0 = time.monotonic()
+    rep = c.call(_traj(1), timeout=10.0, resend_s=0.5)
+    assert rep["answer"] == 2 and c.resends == 1 and time.monotonic() - t0 < 2.5

@@ -519,7 +519,9 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
                         rec["restarted_s"] = round(time.monotonic() - t_kill, 2)
                 if name != "assembly_executive":
                     th.join(timeout)  # the run goes on (or fails a step) with the node back
-                if name == "assembly_executive" or not result or result.get("steps_done") != result.get("steps_total"):
+                # an /assemble that failed outright (no step count) is tried again as a failed step is
+                if name == "assembly_executive" or "steps_total" not in result \
+                        or result.get("steps_done") != result.get("steps_total"):
                     result = assemble()  # a killed executive resumes; a failed run is tried once more
                 rec.update(resumed=bool(result.get("resumed")), steps_done=int(result.get("steps_done") or 0),
                            steps_total=int(result.get("steps_total") or 0), fault_hit=hit,

@@ -73,6 +73,11 @@ PARAMS = (
 )
 ABOVE_MIN_POINTS = 1000  # a look above the target is acted on only with this many points explained ...
 ABOVE_MIN_FITNESS = 0.97  # ... and this fitness (looks after a lift: 1300-7200 points, fitness >= 0.975)
+# idempotent requests are sent again when their reply is this late (s): a killed node loses the requests it held,
+# and the restarted one answers the next (a set_scene takes well under 1 s, a plan a few, a detection up to ~30 s)
+RESEND_S = {"/motion_planner/set_scene": 5.0, "/motion_planner/plan_pick": 20.0, "/motion_planner/plan_place": 20.0,
+            "/motion_planner/plan_move": 20.0, "/perception/detect": 60.0, "/perception/locate": 15.0,
+            "/perception/compare": 15.0, "/sim/status": 2.0}
 PERSISTED = ("job", "run_root")  # run-time settings a restarted node gets back (crash-only)
 
 
@@ -103,10 +108,23 @@ class RosCellPort:
         self.fastened: list[list[str]] = []  # simulator part pairs fastened so far
         self.clamped: dict[str, str] = {}  # base body -> its sim part clamped to the table
         self.seen_in_hand: dict[str, np.ndarray] = {}  # body -> T_world_body seen after the lift (look_in_hand)
+        self._scene: tuple[str | None, dict[str, Any]] | None = None  # (planner's scene_id, the scene last set)
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
-        return self.node.json_client_cached(service).call(payload, timeout=timeout)
+        rep = self.node.json_client_cached(service).call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+        if service.startswith("/motion_planner/plan_") and self._scene is not None \
+                and rep.get("scene_id") != self._scene[0]:
+            # the planner restarted after the scene was set and planned in an empty world: set it again, plan again
+            self.record.event("planner_scene_resent", service=service, planned_in=rep.get("scene_id"),
+                              was=self._scene[0])
+            self._send_scene(self._scene[1])
+            rep = self.node.json_client_cached(service).call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+        return rep
+
+    def _send_scene(self, scene: dict[str, Any]) -> None:
+        rep = self._json("/motion_planner/set_scene", scene, timeout=20.0)
+        self._scene = (rep.get("scene_id"), scene)
 
     def _body_json(self, b: Body) -> dict[str, Any]:
         return {"id": b.id, "meshes": [{"path": str(self.prepared.mesh_path(p)), "pose": pose_to_json(b.offsets[p])}
@@ -204,7 +222,7 @@ class RosCellPort:
                 bodies.append({**self._body_json(b), "pose": pose_to_json(poses[b.id])})
         scene = {"parts": bodies, "held": held or self.held}
         self.record.path("planning_scene.json").write_text(json.dumps(scene))  # the last scene, for debugging
-        self._json("/motion_planner/set_scene", scene, timeout=20.0)
+        self._send_scene(scene)
 
     # -- CellPort ---------------------------------------------------------------------------------------------------
     def locate(self, bodies: list[Body]) -> dict[str, np.ndarray]:

@@ -12,6 +12,7 @@ plans treat every configuration along it as an obstacle, so two independent moti
 """
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -63,6 +64,10 @@ class MotionPlannerNode(M2SNode):
         self.guard = PathGuard.from_params(self.params)
         self.workspace = Workspace.from_config(self.cell.raw, self.cell.table_size)
         self.parts: dict[str, ScenePart] = {}
+        # which set_scene a plan was made in ("" before the first): a client that set a scene sees from a plan's
+        # scene_id that this process restarted since, and its scene is gone
+        self.scene_id = ""
+        self._scenes_set = 0
         self.joints: dict[str, np.ndarray] = {a: c.home.copy() for a, c in self.cell.arms.items()}
         self.holding: dict[str, Holding] = {}
         self.grasped: dict[tuple[str, str], Holding] = {}  # (arm, part) -> grasp of the last pick plan
@@ -164,7 +169,9 @@ class MotionPlannerNode(M2SNode):
         with self.lock:
             self.parts = parts
             self.holding = holding
-        return {"parts": sorted(parts), "held": {a: h.part for a, h in holding.items()}}
+            self._scenes_set += 1
+            self.scene_id = f"{os.getpid()}.{self._scenes_set}"
+        return {"parts": sorted(parts), "held": {a: h.part for a, h in holding.items()}, "scene_id": self.scene_id}
 
     def _scene(self, arm: str, other_mode: str) -> PlanningScene:
         now = time.monotonic()
@@ -212,7 +219,7 @@ class MotionPlannerNode(M2SNode):
             self._register(arm, req, [plan.approach, plan.grasp, plan.lift])
         names = self.cell.arms[arm].joint_names
         return {
-            "schema": "plan_result", "arm": arm, "kind": "pick",
+            "schema": "plan_result", "arm": arm, "kind": "pick", "scene_id": self.scene_id,
             "segments": [_grip(False), self._seg("approach", plan.approach, names), self._seg("grasp", plan.grasp, names),
                          _grip(True), self._seg("lift", plan.lift, names)],
             "object_in_tool": {"part": part, "T_tool_mesh": pose_to_json(plan.T_tool_mesh), "width": plan.width},
@@ -251,7 +258,7 @@ class MotionPlannerNode(M2SNode):
             self._register(arm, req, [plan.carry, plan.insert, plan.retreat])
         names = self.cell.arms[arm].joint_names
         return {
-            "schema": "plan_result", "arm": arm, "kind": "place",
+            "schema": "plan_result", "arm": arm, "kind": "place", "scene_id": self.scene_id,
             "segments": [self._seg("carry", plan.carry, names), self._seg("insert", plan.insert, names), _grip(False),
                          self._seg("retreat", plan.retreat, names)],
             "stats": _clean(plan.stats),
@@ -276,7 +283,7 @@ class MotionPlannerNode(M2SNode):
                 raise JsonServiceError(res.reason, res.message)
             self._register(arm, req, [res.trajectory])
         names = self.cell.arms[arm].joint_names
-        return {"schema": "plan_result", "arm": arm, "kind": "move",
+        return {"schema": "plan_result", "arm": arm, "kind": "move", "scene_id": self.scene_id,
                 "segments": [self._seg("move", res.trajectory, names)], "stats": _clean(res.stats)}
 
     @staticmethod

@@ -131,18 +131,38 @@ class JsonClient:
     def __init__(self, node: Node, name: str, cb_group: ReentrantCallbackGroup):
         self._client = node.create_client(JSON_SRV, name, callback_group=cb_group)
         self.name = name
+        self.resends = 0  # requests sent again for want of an answer (see call)
 
-    def call(self, payload: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
+    def call(self, payload: dict[str, Any], timeout: float = 10.0, resend_s: float | None = None) -> dict[str, Any]:
+        """One request; the reply's JSON. With `resend_s` (idempotent requests only) the request is sent again each
+        `resend_s` without an answer, until `timeout`: a request in flight when its server was killed is lost with it,
+        and so is one sent before discovery has noticed the death; the restarted server answers the next one."""
         if not self._client.wait_for_service(timeout_sec=min(timeout, 5.0)):
             raise JsonServiceError("unavailable", f"service {self.name} is not available")
         req = JSON_SRV.Request()
         req.load_namespace = dumps(payload)
         done = threading.Event()
-        future = self._client.call_async(req)
-        future.add_done_callback(lambda _f: done.set())
-        if not done.wait(timeout):
-            self._client.remove_pending_request(future)
-            raise JsonServiceError("timeout", f"{self.name} did not answer within {timeout:.1f} s")
+        futures = []
+
+        def send() -> None:
+            f = self._client.call_async(req)
+            f.add_done_callback(lambda _f: done.set())
+            futures.append(f)
+
+        send()
+        t_end = time.monotonic() + timeout
+        while not done.wait(max(0.0, min(resend_s or timeout, t_end - time.monotonic()))):
+            if time.monotonic() >= t_end:
+                for f in futures:
+                    self._client.remove_pending_request(f)
+                raise JsonServiceError("timeout", f"{self.name} did not answer within {timeout:.1f} s"
+                                                  + (f" ({len(futures)} requests sent)" if len(futures) > 1 else ""))
+            send()
+            self.resends += 1
+        future = next(f for f in futures if f.done())
+        for f in futures:
+            if not f.done():
+                self._client.remove_pending_request(f)
         res = future.result()
         if res is None:
             raise JsonServiceError("no_response", f"{self.name} returned no response")
