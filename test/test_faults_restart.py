@@ -43,7 +43,7 @@ class _Planner:
                 self.scene_id = f"{self.pid}.{len(self.scenes)}"
                 return {"ok": True, "parts": [], "held": {}, "scene_id": self.scene_id}
             return {"ok": True, "kind": "move", "segments": [], "scene_id": self.scene_id}
-        return SimpleNamespace(call=call)
+        return SimpleNamespace(call=call, resends=0)
 
 
 def test_a_restarted_planner_gets_the_scene_again_before_its_plan_is_used(tmp_path):

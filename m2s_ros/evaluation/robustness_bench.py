@@ -474,6 +474,8 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
 
     from std_msgs.msg import String
 
+    from rclpy.qos import QoSProfile
+
     from m2s_ros.ros.framework import QOS_LATCHED
     from m2s_ros.ros.testing import running_cell
 
@@ -484,8 +486,10 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
                       backoff_s=0.5, restart_window_s=60.0, max_restarts=3) as cell:
         orch = cell.orchestrator
         msgs: list[dict] = []
-        cell.node.create_subscription(String, "/assembly/status", lambda m: msgs.append(json.loads(m.data)),
-                                      QOS_LATCHED)
+        # a deep reader history: the status topic is latched with depth 1, and "start" is followed within ms by
+        # "perceive" (with depth 1 here the fault point before the first motion was missed)
+        deep = QoSProfile(depth=50, reliability=QOS_LATCHED.reliability, durability=QOS_LATCHED.durability)
+        cell.node.create_subscription(String, "/assembly/status", lambda m: msgs.append(json.loads(m.data)), deep)
 
         def assemble() -> dict:
             ok, text = cell.call_trigger("/assemble", timeout=timeout)

@@ -70,6 +70,10 @@ PARAMS = (
               "leg 25.6 mm off, past the 2 rings' reach)", range=(0, 4), live=True),
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
+    ParamSpec("refusal_look_backoff", 0.08, "m: before the insertion search's first try the refused part is backed "
+              "off its mate this far along the insertion axis and looked at there, clear of its mates (a leg pressed "
+              "beside its hole can turn in the fingers; pressed on the seat the look is not clear enough to act on); "
+              "0: looked at where it was refused", range=(0.0, 0.1), live=True),
 )
 ABOVE_MIN_POINTS = 1000  # a look above the target is acted on only with this many points explained ...
 ABOVE_MIN_FITNESS = 0.97  # ... and this fitness (looks after a lift: 1300-7200 points, fitness >= 0.975)
@@ -112,7 +116,11 @@ class RosCellPort:
 
     # -- helpers --------------------------------------------------------------------------------------------------
     def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
-        rep = self.node.json_client_cached(service).call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+        client = self.node.json_client_cached(service)
+        resends = client.resends
+        rep = client.call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+        if client.resends > resends:  # unanswered (its node was killed or slow): answered after being sent again
+            self.record.event("request_resent", service=service, times=client.resends - resends)
         if service.startswith("/motion_planner/plan_") and self._scene is not None \
                 and rep.get("scene_id") != self._scene[0]:
             # the planner restarted after the scene was set and planned in an empty world: set it again, plan again
@@ -508,7 +516,7 @@ class RosCellPort:
                "backoff": float(self.node.insertion_backoff)}
         grasp = self.placed_grasp.get(arm)
         req.update({"object_in_tool": grasp} if grasp and grasp["part"] == body.id else {"part": body.id})
-        seen = self._look_after_refusal(arm, body)
+        seen = self._look_after_refusal(arm, body, req)
         for attempt in (0, 1):
             try:
                 plan = self._json("/motion_planner/plan_place", {**req, **({"seen_pose": seen} if seen else {})},
@@ -529,17 +537,28 @@ class RosCellPort:
         self._insert(arm, body, self._trajectory(plan, "insert"))
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
-    def _look_after_refusal(self, arm: str, body: Body) -> dict[str, Any] | None:
+    def _look_after_refusal(self, arm: str, body: Body, req: dict[str, Any]) -> dict[str, Any] | None:
         """Before the search's first try: pressed onto its mate off the hole, a held stick can turn in the fingers
-        (the stool's legs by about 30 deg about their length), and every offset then fails. Looked at where it was
-        to go in, a clear look that finds it turned gives the grasp the search goes on with (as seen, JSON)."""
+        (the stool's legs by about 30 deg about their length), and every offset then fails. Backed off its mate
+        (`refusal_look_backoff`) and looked at there, a clear look that finds it turned gives the grasp the search
+        goes on with (as seen, JSON). `req` is the search's place request (its grasp and mates)."""
         last = self.inserted_at.get(arm)
         if not self.node.look_in_hand or last is None or last[0] != body.id or last[2]:
             return None
         self.inserted_at[arm] = (last[0], last[1], True)  # once per place
+        prior = pose_to_json(last[1])
+        backoff = float(self.node.refusal_look_backoff)
+        if backoff > 0:
+            try:  # straight out along the insertion axis, contact with the mates allowed (as a search try's carry)
+                out = self._json("/motion_planner/plan_place", {**req, "target_pose": pose_to_json(last[1]),
+                                                                "backoff": backoff}, timeout=60.0)
+                self._execute(arm, self._trajectory(out, "carry"), phase="carry")
+                prior = out.get("pre_insert_pose", prior)
+            except (JsonServiceError, StepFailure) as e:  # looked at where it is, as before
+                self.record.event("refused_not_backed_off", body=body.id, arm=arm, reason=str(e)[:300])
         try:
-            rep = self._json("/perception/locate", {"body": body.id, "prior": pose_to_json(last[1]),
-                                                    "max_shift_m": 0.05}, timeout=30.0)
+            rep = self._json("/perception/locate", {"body": body.id, "prior": prior, "max_shift_m": 0.05},
+                             timeout=30.0)
         except JsonServiceError as e:
             self.record.event("refused_not_seen", body=body.id, arm=arm, reason=f"{e.code}: {e.message}")
             return None
@@ -815,7 +834,7 @@ class AssemblyExecutive(M2SNode):
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
         for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift",
-                     "above_target_max_turn"):
+                     "above_target_max_turn", "refusal_look_backoff"):
             if name in values:
                 setattr(self, name, values[name])
 
