@@ -314,6 +314,12 @@ def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_
         assert not any(c.startswith("fasten") for c in cell.calls) and "release" in cell.calls[-1]
         assert len(cell.tries) == 18  # rings of 6 and 12
         runs.append(cell.tries)
+        events = [json.loads(line) for line in (tmp_path / name / "events.jsonl").read_text().splitlines()]
+        search = next(e for e in events if e["event"] == "insertion_search")
+        # the world's error at each refusal is recorded (for diagnosis), one per try
+        assert len(search["refusals_mm_deg"]) == 18
+        if name == "turned":
+            assert all(abs(deg - 10.0) < 0.5 for _mm, deg in search["refusals_mm_deg"])
     for a, b in zip(*runs):
         assert np.allclose(a, b)
 

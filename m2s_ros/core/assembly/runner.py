@@ -553,6 +553,7 @@ class AssemblyRunner:
             first = e
             judged = None
         tries, found = 0, None
+        errors: list[list[float]] = []  # the world's error at each refusal (mm, deg): for the record only
         if judged is None:
             self.progress(k - 1, total, "search", f"step {k}: {c.id} did not go in; searching around its target")
             for offset in self.search_offsets():
@@ -563,6 +564,9 @@ class AssemblyRunner:
                     judged = self.port.fasten(c, base) or {}
                 except StepFailure as e:
                     if e.reason == "off_target" or e.reason in PLAN_FAILURES:
+                        if e.details and e.details.get("position_error") is not None:
+                            errors.append([round(1e3 * float(e.details["position_error"]), 1),
+                                           round(float(np.degrees(e.details.get("angle_error") or 0.0)), 1)])
                         continue  # not here (or that offset cannot be reached): the next one
                     raise
                 found = offset
@@ -573,6 +577,7 @@ class AssemblyRunner:
             refused = {f"first_{key}": first.details[key] for key in ("position_error", "angle_error")
                        if first.details and first.details.get(key) is not None}
             self.record.event("insertion_search", step=k, body=c.id, tries=tries, found=found is not None, **refused,
+                              refusals_mm_deg=errors,
                               **({"offset_mm": [round(1e3 * float(v), 1) for v in found]} if found is not None else {}))
             if judged is None:
                 raise first
