@@ -206,7 +206,9 @@ def test_a_params_file_is_parsed_once_by_rcl_and_read_from_the_parameters(monkey
         rclpy.shutdown(context=ctx)
 
 
-def test_an_unanswered_idempotent_request_is_sent_again_and_the_first_answer_taken(echo) -> None:
+def test_a_resent_request_to_a_slow_server_is_answered_once_from_its_first_copy(echo) -> None:
+    """The client sends an unanswered request again (a server killed with it would never answer); a server that is
+    only slow answers every copy with the first one's reply and does the work once."""
     node, client = echo
     from m2s_ros.ros.framework import JsonClient
 
@@ -217,6 +219,26 @@ def test_an_unanswered_idempotent_request_is_sent_again_and_the_first_answer_tak
     assert e.value.code == "timeout"
     time.sleep(2.5)
     node.asked = 0
-    t0 = time.monotonic()
     rep = c.call(_traj(1), timeout=10.0, resend_s=0.5)
-    assert rep["answer"] == 2 and c.resends == 1 and time.monotonic() - t0 < 2.5
+    assert rep["answer"] == 1 and node.asked == 1 and c.resends >= 2
+    # a new request (a new key) is new work
+    assert c.call(_traj(1), timeout=10.0, resend_s=0.5)["answer"] == 2 and node.asked == 2
+
+
+def test_the_request_key_is_taken_off_before_the_schema_and_one_reply_kept_per_key() -> None:
+    from m2s_ros.ros.framework import REQUEST_KEY, _Replies, take_request_key
+
+    key, text = take_request_key(json.dumps({REQUEST_KEY: "k1", **_traj(1)}))
+    assert key == "k1" and REQUEST_KEY not in json.loads(text) and json.loads(text) == _traj(1)
+    assert take_request_key(json.dumps(_traj(1)))[0] is None
+    assert take_request_key('{"_request": 5}')[0] is None and take_request_key("{not json")[0] is None
+    replies = _Replies(size=8)
+    first, ready, slot = replies.claim("k1")
+    assert first and not ready.is_set()
+    slot[:] = ["reply", True]
+    ready.set()
+    again, ready2, slot2 = replies.claim("k1")
+    assert not again and ready2.is_set() and slot2 == ["reply", True]
+    for k in range(20):  # bounded: old keys go
+        replies.claim(f"x{k}")
+    assert len(replies._by_key) <= 8

@@ -210,7 +210,8 @@ class RosCellPort:
     def _gripper(self, arm: str, close: bool) -> None:
         req = SetBool.Request()
         req.data = close
-        res = self.node.call_service(SetBool, f"/{arm}/gripper", req, timeout=15.0)
+        # open or close is idempotent: sent again when unanswered (a driver killed with the request lost it)
+        res = self.node.call_service(SetBool, f"/{arm}/gripper", req, timeout=15.0, resend_s=4.0)
         if not res.success:
             raise StepFailure("gripper_failed", f"{arm}: {res.message}")
 

@@ -24,7 +24,6 @@ from sensor_msgs.msg import Image as ImageMsg
 from m2s_ros.core.assembly.job import Job
 from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.graph.data import ItemRecord, load_item
-from m2s_ros.core.graph.graph_png import draw_graph_png
 from m2s_ros.core.graph.planner import (AnnotatedBackend, BackendError, PlannerConfig, PlannerError, ManualPlanner,
                                         failure_json, folder_inputs, ikea_inputs, make_backend)
 from m2s_ros.core.graph.set_of_marks import png_bytes, read_png
@@ -184,6 +183,8 @@ class ManualPlannerNode(M2SNode):
                 self.get_logger().warning(redact_secrets(f"plan for {rec.ref} failed: {e}"))
                 return _redacted(failure_json(rec.ref, e))
         out = _redacted(result.to_json(rec.ref))  # an endpoint may echo the API key: never in a reply or record
+        from m2s_ros.core.graph.graph_png import draw_graph_png  # matplotlib: ~1 s of a restart, only when drawing
+
         png = draw_graph_png(result.tree, {p["id"]: p["name"] for p in result.parts}, out["equivalence"],
                              title=f"{rec.ref} ({out['provenance']['backend']}"
                                    f"{', oracle' if out['provenance']['oracle'] else ''})")

@@ -10,6 +10,7 @@ import json
 import threading
 import time
 import traceback
+import uuid
 import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -28,7 +29,7 @@ from std_srvs.srv import Trigger
 
 from m2s_ros.core.cell_config import CellConfig, default_config_path, load_params
 from m2s_ros.core.schemas import SchemaError, parse_json, validate
-from m2s_ros.core.validate import DEFAULT_LIMITS, InvalidInput, PayloadLimits, redact_secrets
+from m2s_ros.core.validate import DEFAULT_LIMITS, InvalidInput, PayloadLimits, loads, redact_secrets
 
 JSON_SRV = AddDiagnostics
 
@@ -98,17 +99,42 @@ def dumps(payload: Any) -> str:
     return json.dumps(payload, default=_json_default, allow_nan=False)
 
 
-def call_blocking(client: Any, name: str, request: Any, timeout: float, wait_s: float = 5.0) -> Any:
-    """Call a service and wait for the answer (the client's node must be spun by another thread)."""
+def call_blocking(client: Any, name: str, request: Any, timeout: float, wait_s: float = 5.0,
+                  resend_s: float | None = None) -> Any:
+    """Call a service and wait for the answer (the client's node must be spun by another thread). With `resend_s`
+    (idempotent requests only) the request is sent again each `resend_s` without an answer, until `timeout`."""
     if not client.wait_for_service(timeout_sec=min(timeout, wait_s)):
         raise JsonServiceError("unavailable", f"service {name} is not available")
+    return await_reply(client, name, request, timeout, resend_s)[0]
+
+
+def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: float | None = None
+                ) -> tuple[Any, int]:
+    """(response, requests sent): send `request`, and again each `resend_s` without an answer (a request in
+    flight when its server was killed is lost with it, as is one sent before discovery noticed the death; the
+    restarted server answers the next), until `timeout`; the first answer is taken."""
     done = threading.Event()
-    future = client.call_async(request)
-    future.add_done_callback(lambda _f: done.set())
-    if not done.wait(timeout):
-        client.remove_pending_request(future)
-        raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s")
-    return future.result()
+    futures = []
+
+    def send() -> None:
+        f = client.call_async(request)
+        f.add_done_callback(lambda _f: done.set())
+        futures.append(f)
+
+    send()
+    t_end = time.monotonic() + timeout
+    while not done.wait(max(0.0, min(resend_s or timeout, t_end - time.monotonic()))):
+        if time.monotonic() >= t_end:
+            for f in futures:
+                client.remove_pending_request(f)
+            raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s"
+                                              + (f" ({len(futures)} requests sent)" if len(futures) > 1 else ""))
+        send()
+    future = next(f for f in futures if f.done())
+    for f in futures:
+        if not f.done():
+            client.remove_pending_request(f)
+    return future.result(), len(futures)
 
 
 class JsonPublisher:
@@ -123,6 +149,49 @@ class JsonPublisher:
         payload = {"schema": self._schema, **payload}
         validate(json.loads(dumps(payload)), self._schema)
         self._pub.publish(String(data=dumps(payload)))
+
+
+REQUEST_KEY = "_request"  # a JSON request's idempotency key: taken off before the schema, one reply per key
+_REPLY_TTL_S = 600.0
+
+
+class _Replies:
+    """Replies by idempotency key, for a while: a copy of a request being answered waits for that answer, a copy
+    of one answered gets the same reply. Bounded (the oldest go first)."""
+
+    def __init__(self, size: int = 256) -> None:
+        self._lock = threading.Lock()
+        self._by_key: dict[str, tuple[float, threading.Event, list]] = {}
+        self._size = size
+
+    def claim(self, key: str) -> tuple[bool, threading.Event, list]:
+        """(first, event, slot): the first caller answers and fills slot; later ones wait on event."""
+        with self._lock:
+            now = time.monotonic()
+            hit = self._by_key.get(key)
+            if hit is not None and now - hit[0] < _REPLY_TTL_S:
+                return False, hit[1], hit[2]
+            if len(self._by_key) >= self._size:
+                for k in sorted(self._by_key, key=lambda k: self._by_key[k][0])[: self._size // 4]:
+                    del self._by_key[k]
+            entry = (now, threading.Event(), [])
+            self._by_key[key] = entry
+            return True, entry[1], entry[2]
+
+
+def take_request_key(text: str, limits: PayloadLimits = DEFAULT_LIMITS) -> tuple[str | None, str]:
+    """(key, text without it) of a JSON request; (None, text) when it has none (or is not JSON: the schema check
+    will say so)."""
+    if f'"{REQUEST_KEY}"' not in text:
+        return None, text
+    try:
+        raw = loads(text, limits)
+    except InvalidInput:
+        return None, text
+    key = raw.pop(REQUEST_KEY, None) if isinstance(raw, dict) else None
+    if not isinstance(key, str) or not 0 < len(key) <= 64:
+        return None, text
+    return key, json.dumps(raw)
 
 
 class JsonClient:
@@ -140,30 +209,11 @@ class JsonClient:
         if not self._client.wait_for_service(timeout_sec=min(timeout, 5.0)):
             raise JsonServiceError("unavailable", f"service {self.name} is not available")
         req = JSON_SRV.Request()
-        req.load_namespace = dumps(payload)
-        done = threading.Event()
-        futures = []
-
-        def send() -> None:
-            f = self._client.call_async(req)
-            f.add_done_callback(lambda _f: done.set())
-            futures.append(f)
-
-        send()
-        t_end = time.monotonic() + timeout
-        while not done.wait(max(0.0, min(resend_s or timeout, t_end - time.monotonic()))):
-            if time.monotonic() >= t_end:
-                for f in futures:
-                    self._client.remove_pending_request(f)
-                raise JsonServiceError("timeout", f"{self.name} did not answer within {timeout:.1f} s"
-                                                  + (f" ({len(futures)} requests sent)" if len(futures) > 1 else ""))
-            send()
-            self.resends += 1
-        future = next(f for f in futures if f.done())
-        for f in futures:
-            if not f.done():
-                self._client.remove_pending_request(f)
-        res = future.result()
+        # a resent request carries one key (REQUEST_KEY): a live server that is only slow answers its copies from
+        # the first one's reply instead of doing the work again (a queue of copies once held a planner for 20 s)
+        req.load_namespace = dumps({REQUEST_KEY: uuid.uuid4().hex, **payload} if resend_s else payload)
+        res, sent = await_reply(self._client, self.name, req, timeout, resend_s)
+        self.resends += sent - 1
         if res is None:
             raise JsonServiceError("no_response", f"{self.name} returned no response")
         try:
@@ -409,10 +459,31 @@ class M2SNode(Node):
         node's reentrant one): a mutually exclusive group queues calls that would only wait on a lock, so they do
         not hold the executor's threads while subscriptions starve."""
 
+        replies = _Replies()
+
         def on_call(request: Any, response: Any) -> Any:
+            key, text = take_request_key(request.load_namespace, limits)
+            if key is None:
+                return answer(text, response)
+            first, ready, slot = replies.claim(key)
+            if first:
+                try:
+                    answer(text, response)
+                finally:
+                    slot[:] = [response.message, response.success]
+                    ready.set()
+            elif ready.wait(_REPLY_TTL_S) and slot:  # a copy of a request answered (or being answered) already
+                response.message, response.success = slot
+                self.get_logger().debug(f"{name}: a resent request answered with its first reply")
+            else:
+                response.message, response.success = dumps(error_reply("timeout", "the first copy of this request "
+                                                                       "was not answered")), False
+            return response
+
+        def answer(text: str, response: Any) -> Any:
             t0 = time.monotonic()
             try:
-                payload = parse_json(request.load_namespace, request_schema, limits)
+                payload = parse_json(text, request_schema, limits)
                 result = handler(payload) or {}
                 result = {"ok": True, **result}
                 if response_schema:
@@ -443,13 +514,15 @@ class M2SNode(Node):
     def json_client(self, name: str) -> JsonClient:
         return JsonClient(self, name, self.cb_group)
 
-    def call_service(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0) -> Any:
-        """Blocking call of a plain (non-JSON) service from inside a callback; raises JsonServiceError."""
+    def call_service(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0,
+                     resend_s: float | None = None) -> Any:
+        """Blocking call of a plain (non-JSON) service from inside a callback; raises JsonServiceError. `resend_s`:
+        an idempotent request, sent again when unanswered (call_blocking)."""
         clients = self.__dict__.setdefault("_plain_clients", {})
         client = clients.get((srv_type, name))
         if client is None:
             client = clients[(srv_type, name)] = self.create_client(srv_type, name, callback_group=self.cb_group)
-        return call_blocking(client, name, request, timeout)
+        return call_blocking(client, name, request, timeout, resend_s=resend_s)
 
     def close(self) -> None:
         """Override to release resources (called once on shutdown, before destroy_node)."""
