@@ -5,9 +5,8 @@ ROS launch is not on PyPI, so this small supervisor stands in for it. Readiness 
 
 Restarts are budgeted as a rate: at most `max_restarts` in any `restart_window_s` (default 3 in 60 s), with
 the first death in a window restarted at once and exponential backoff over the further ones. A node that dies more
-often gives up: the cell is then
-unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it) and writes into `cell.json`
-(`healthy`, `gave_up`) and `health.json` in the run folder.
+often gives up: the cell is then unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it)
+and writes into `cell.json` (`healthy`, `gave_up`) and `health.json` in the run folder.
 
 Discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) whatever the calling shell says; widening
 it is explicit: `Orchestrator(discovery_range="SUBNET")` or the environment variable M2S_DISCOVERY_RANGE.
