@@ -236,3 +236,26 @@ def test_a_reinsertion_from_contact_backs_off_and_goes_in_again_in_straight_line
     assert np.allclose(kin.fk(again.insert.q[-1]) @ pick.T_tool_mesh, shifted, atol=2e-3)
     for t in (again.carry, again.insert, again.retreat):
         assert not check_limits(t, cell.limits)
+
+
+def test_the_pre_place_pose_clears_mates_the_part_goes_in_beside(planner):
+    """An upper slat is lowered past the end panels' outer edges (1 mm clear): 8 cm above its target it would still
+    overlap them, and the free carry would end against them. Its pre-place pose is set back until the part clears
+    every mate it overlaps across the insertion axis (by CLEAR_MARGIN); away from them the default stays."""
+    from m2s_ros.core.geometry import transform_points
+    from m2s_ros.core.planning.planner import CLEAR_MARGIN
+
+    cell, mp = planner
+    sc = scene(cell)
+    _fastened_pair(sc, ("base", [-0.2, -0.40, 0.075], [0.1, 0.04, 0.15]),
+                   ("post", [-0.2, -0.10, 0.075], [0.1, 0.04, 0.15]))
+    pick, held = _picked_stick(cell, mp, sc)
+    stick = box([0.4, 0.03, 0.03])
+    target = at([-0.2 - 0.05 - 0.015 - 0.001, -0.25, 0.06], np.pi / 2)  # beside both posts, 9 cm below their tops
+    res = mp.plan_place("left_arm", held, target, sc, pick.q_end, mating=["base"], insertion_dir=(0, 0, -1))
+    assert res.ok, (res.reason, res.message)
+    bottom = transform_points(mp.kin["left_arm"].fk(res.carry.q[-1]) @ held.T_tool_mesh, stick)[:, 2].min()
+    assert bottom >= 0.15 + CLEAR_MARGIN - 0.003 and res.stats["preplace"] > mp.preplace
+    away = mp.plan_place("left_arm", held, at([-0.2, -0.25, 0.4], np.pi / 2), sc, pick.q_end, mating=["base"],
+                         insertion_dir=(0, 0, -1))
+    assert away.ok and "preplace" not in away.stats

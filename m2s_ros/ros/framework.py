@@ -116,6 +116,9 @@ def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: 
     done = threading.Event()
     futures = []
 
+    def answered(f: Any) -> bool:  # a copy's "in progress" is no answer: the first copy's is awaited
+        return f.done() and getattr(f.result(), "message", None) != IN_PROGRESS_REPLY
+
     def send() -> None:
         f = client.call_async(request)
         f.add_done_callback(lambda _f: done.set())
@@ -123,14 +126,23 @@ def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: 
 
     send()
     t_end = time.monotonic() + timeout
-    while not done.wait(max(0.0, min(resend_s or timeout, t_end - time.monotonic()))):
-        if time.monotonic() >= t_end:
+    t_send = time.monotonic()
+    while True:
+        wait = min(t_end, t_send + (resend_s or timeout)) - time.monotonic()
+        done.wait(max(0.0, wait))
+        done.clear()
+        if any(answered(f) for f in futures):
+            break
+        now = time.monotonic()
+        if now >= t_end:
             for f in futures:
                 client.remove_pending_request(f)
             raise JsonServiceError("timeout", f"{name} did not answer within {timeout:.1f} s"
                                               + (f" ({len(futures)} requests sent)" if len(futures) > 1 else ""))
-        send()
-    future = next(f for f in futures if f.done())
+        if resend_s and now >= t_send + resend_s:
+            send()
+            t_send = now
+    future = next(f for f in futures if answered(f))
     for f in futures:
         if not f.done():
             client.remove_pending_request(f)
@@ -152,6 +164,8 @@ class JsonPublisher:
 
 
 REQUEST_KEY = "_request"  # a JSON request's idempotency key: taken off before the schema, one reply per key
+IN_PROGRESS_REPLY = json.dumps({"ok": False, "error": {"code": "in_progress", "message": "a copy of this request is "
+                                                       "being answered"}})
 _REPLY_TTL_S = 600.0
 
 
@@ -472,12 +486,12 @@ class M2SNode(Node):
                 finally:
                     slot[:] = [response.message, response.success]
                     ready.set()
-            elif ready.wait(_REPLY_TTL_S) and slot:  # a copy of a request answered (or being answered) already
+            elif ready.is_set() and slot:  # a copy of a request answered already: the same reply
                 response.message, response.success = slot
                 self.get_logger().debug(f"{name}: a resent request answered with its first reply")
-            else:
-                response.message, response.success = dumps(error_reply("timeout", "the first copy of this request "
-                                                                       "was not answered")), False
+            else:  # being answered: never hold an executor thread for it (copies would block the node); the
+                # client waits on for the first copy's answer
+                response.message, response.success = IN_PROGRESS_REPLY, False
             return response
 
         def answer(text: str, response: Any) -> Any:

@@ -4,9 +4,9 @@ ROS launch is not on PyPI, so this small supervisor stands in for it. Readiness 
 `/<node>/health` Trigger, asked from a private rclpy context in the cell's domain.
 
 Restarts are budgeted as a rate: at most `max_restarts` in any `restart_window_s` (default 3 in 60 s), with
-the first death in a window restarted at once and exponential backoff over the further ones. A node that dies more
-often gives up: the cell is then unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it)
-and writes into `cell.json` (`healthy`, `gave_up`) and `health.json` in the run folder.
+exponential backoff over the restarts in the window. A node that dies more often gives up: the cell is then
+unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it) and writes into `cell.json`
+(`healthy`, `gave_up`) and `health.json` in the run folder.
 
 Discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) whatever the calling shell says; widening
 it is explicit: `Orchestrator(discovery_range="SUBNET")` or the environment variable M2S_DISCOVERY_RANGE.
@@ -262,9 +262,7 @@ class Orchestrator:
                                   "(last log lines in %s)", n.name, recent + 1, self.restart_window_s, n.log_path)
                         self._write_cell_json()
                         continue
-                    # crash-only: the first death in a window is restarted at once (a kill -9 costs only the
-                    # start-up); repeated deaths back off exponentially
-                    delay = 0.0 if recent == 0 else self.backoff_s * (2 ** (recent - 1))
+                    delay = self.backoff_s * (2 ** recent)
                     n.next_restart = now + delay
                     self._event("died", node=n.name, code=n.proc.returncode, restart_in_s=round(delay, 2))
                 elif now >= n.next_restart:

@@ -123,6 +123,9 @@ class PlacePlan:
         return None if self.retreat is None else self.retreat.q[-1]
 
 
+CLEAR_MARGIN = 0.02  # m: a pre-place pose clears its mates by this much (the carry's free motion ends there)
+
+
 def _mates(scene: PlanningScene, mating: Sequence[str]) -> set[str]:
     """The mating parts and everything fastened to them, as far as the scene has them."""
     return {g for m in mating for g in (m, *scene.group(m)) if g in scene.parts}
@@ -444,16 +447,58 @@ class MotionPlanner:
         `insertion_dir` None: straight down, else sideways towards the mating parts (a box's lower slat goes onto the
         end panels' edges from outside: from above it would pass through their upper edges)."""
         if insertion_dir is not None:
-            return self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
-        first = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, (0.0, 0.0, -1.0), backoff)
+            return self._place_clear(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+        first = self._place_clear(arm, held, T_world_mesh_target, scene, q_start, mating, (0.0, 0.0, -1.0), backoff)
         side = self._towards_mates(held, T_world_mesh_target, scene, mating)
         if first.ok or side is None or first.reason not in ("goal_in_collision", "no_ik", "straight_path_in_collision",
                                                             "no_straight_path"):
             return first
-        again = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, side, backoff)
+        again = self._place_clear(arm, held, T_world_mesh_target, scene, q_start, mating, side, backoff)
         if again.ok:
             again.stats["insertion_dir"] = [round(float(v), 4) for v in side]
         return again if again.ok else first
+
+    def _place_clear(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
+                     q_start: Sequence[float], mating: Sequence[str], insertion_dir: Sequence[float],
+                     backoff: float | None) -> PlacePlan:
+        """`_place_along`, with the pre-place pose far enough back that the part is clear of its mates there: a
+        box's upper slat 8 cm above its target still overlaps the end panels' edges (1 mm apart by design), and the
+        free carry into that pose pressed on them (300 N) when the grasp or the scene was 1-3 mm off. Falls back to
+        `preplace_distance` when the farther pose cannot be planned."""
+        if backoff is None:
+            clear = self._clear_of_mates(held, T_world_mesh_target, scene, mating, insertion_dir)
+            if clear > self.preplace:
+                plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir,
+                                         None, pre=clear)
+                if plan.ok:
+                    plan.stats["preplace"] = round(clear, 4)
+                    return plan
+        return self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+
+    def _clear_of_mates(self, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
+                        mating: Sequence[str], insertion_dir: Sequence[float]) -> float:
+        """How far back along the insertion axis (m) the part at its target must be to clear every mating part it
+        goes in beside: their footprints across that axis (bounding boxes) are apart but within CLEAR_MARGIN. A mate
+        whose footprint the part's overlaps is one it lands on or goes into (a leg on a seat, a slat into the end
+        panels' edges, which goes in sideways): it sets no distance. 0: no mate is beside it."""
+        mates = _mates(scene, mating)
+        if not mates or held.part not in scene.parts:
+            return 0.0
+        up = -np.asarray(insertion_dir, float) / np.linalg.norm(insertion_dir)
+        e1 = np.cross(up, (1.0, 0.0, 0.0) if abs(up[0]) < 0.9 else (0.0, 1.0, 0.0))
+        e1 /= np.linalg.norm(e1)
+        B = np.c_[e1, np.cross(up, e1)]
+        P = transform_points(T_world_mesh_target, self._group_body(scene, held.part).all_points())
+        p_lo, p_hi = (P @ B).min(axis=0), (P @ B).max(axis=0)
+        need = 0.0
+        for g in mates:
+            Q = scene.parts[g].world_points()
+            q_lo, q_hi = (Q @ B).min(axis=0), (Q @ B).max(axis=0)
+            near = np.all(q_hi >= p_lo - CLEAR_MARGIN) and np.all(q_lo <= p_hi + CLEAR_MARGIN)
+            overlap = np.all(q_hi > p_lo) and np.all(q_lo < p_hi)
+            if near and not overlap:
+                need = max(need, float((Q @ up).max() - (P @ up).min()))
+        return need + CLEAR_MARGIN if need > 0 else 0.0
 
     def _towards_mates(self, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
                        mating: Sequence[str]) -> np.ndarray | None:
@@ -471,14 +516,14 @@ class MotionPlanner:
 
     def _place_along(self, arm: str, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
                      q_start: Sequence[float], mating: Sequence[str], insertion_dir: Sequence[float],
-                     backoff: float | None) -> PlacePlan:
+                     backoff: float | None, pre: float | None = None) -> PlacePlan:
         t0 = time.perf_counter()
         try:
             self._arm(arm)
             q0 = np.asarray(q_start, float)
             d = np.asarray(insertion_dir, float)
             d = d / np.linalg.norm(d)
-            pre = self.preplace if backoff is None else float(backoff)
+            pre = float(backoff) if backoff is not None else (self.preplace if pre is None else float(pre))
             T_tool_target = T_world_mesh_target @ invert(held.T_tool_mesh)
             T_pre = T_tool_target.copy()
             T_pre[:3, 3] -= pre * d
