@@ -92,12 +92,16 @@ def _leg_and_side_by_side_sticks(chair, noise_seed: int) -> None:
     # nothing placed twice: every detection a different body
     assert len({d.body.id for d in res.detections}) == 4
     # the sticks' centres are where they were put (not swapped between lengths)
+    # (matched by centre: a mesh frame's origin is the item's, far from the part, and a detection at a symmetric
+    # pose, which is as good, puts that origin elsewhere)
+    def centre(d) -> np.ndarray:
+        return transform_points(d.T_world_body, item.meshes[int(d.body.id)].bounds.mean(0)[None])[0]
+
     for pid in (STICK_LONG, STICK_A):
         c_true = transform_points(layout[pid], item.meshes[int(pid)].bounds.mean(0)[None])[0]
         d = min((d for d in res.detections if groups[d.body.id] == groups[pid]),
-                key=lambda d: np.linalg.norm(d.T_world_body[:3, 3] - layout[pid][:3, 3]))
-        c_est = transform_points(d.T_world_body, item.meshes[int(d.body.id)].bounds.mean(0)[None])[0]
-        assert np.linalg.norm(c_est - c_true) < 0.01
+                key=lambda d: np.linalg.norm(centre(d) - c_true))
+        assert np.linalg.norm(centre(d) - c_true) < 0.01  # identical copies may trade ids
 
 
 def test_eval_trial_with_the_look_alike_parts() -> None:
