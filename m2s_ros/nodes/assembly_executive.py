@@ -71,9 +71,9 @@ PARAMS = (
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
     ParamSpec("refusal_look_backoff", 0.08, "m: before the insertion search's first try the refused part is backed "
-              "off its mate this far along the insertion axis and looked at there, clear of its mates (a leg pressed "
-              "beside its hole can turn in the fingers; pressed on the seat the look is not clear enough to act on); "
-              "0: looked at where it was refused", range=(0.0, 0.1), live=True),
+              "off its mate this far along the insertion axis and looked at there, clear of its mates (pressed on the "
+              "seat the look was not clear enough to act on: fitness 0.84-0.92 against 0.98 backed off); a part "
+              "seen turned in the hand is searched for with the grasp as seen; 0: looked at where it was refused", range=(0.0, 0.1), live=True),
 )
 ABOVE_MIN_POINTS = 1000  # a look above the target is acted on only with this many points explained ...
 ABOVE_MIN_FITNESS = 0.97  # ... and this fitness (looks after a lift: 1300-7200 points, fitness >= 0.975)
@@ -127,7 +127,7 @@ class RosCellPort:
             self.record.event("planner_scene_resent", service=service, planned_in=rep.get("scene_id"),
                               was=self._scene[0])
             self._send_scene(self._scene[1])
-            rep = self.node.json_client_cached(service).call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+            rep = client.call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
         return rep
 
     def _send_scene(self, scene: dict[str, Any]) -> None:
@@ -539,10 +539,11 @@ class RosCellPort:
         self.retreat[arm] = self._trajectory(plan, "retreat")
 
     def _look_after_refusal(self, arm: str, body: Body, req: dict[str, Any]) -> dict[str, Any] | None:
-        """Before the search's first try: pressed onto its mate off the hole, a held stick can turn in the fingers
-        (the stool's legs by about 30 deg about their length), and every offset then fails. Backed off its mate
-        (`refusal_look_backoff`) and looked at there, a clear look that finds it turned gives the grasp the search
-        goes on with (as seen, JSON). `req` is the search's place request (its grasp and mates)."""
+        """Before the search's first try: a part turned in the fingers is refused at every offset. Backed off its
+        mate (`refusal_look_backoff`) and looked at there, a clear look that finds it turned gives the grasp the
+        search goes on with (as seen, JSON). `req` is the search's place request (its grasp and mates). (The stool's
+        leg refused at 31 deg in session 11 was seen 0.4 deg from its planned grasp this way: that turn is not in
+        the hand, and is not explained yet.)"""
         last = self.inserted_at.get(arm)
         if not self.node.look_in_hand or last is None or last[0] != body.id or last[2]:
             return None

@@ -170,8 +170,8 @@ _REPLY_TTL_S = 600.0
 
 
 class _Replies:
-    """Replies by idempotency key, for a while: a copy of a request being answered waits for that answer, a copy
-    of one answered gets the same reply. Bounded (the oldest go first)."""
+    """Replies by idempotency key, for a while: a copy of a request answered already gets the same reply (one still
+    being answered is told so at once, see json_service). Bounded (the oldest go first)."""
 
     def __init__(self, size: int = 256) -> None:
         self._lock = threading.Lock()
@@ -179,7 +179,8 @@ class _Replies:
         self._size = size
 
     def claim(self, key: str) -> tuple[bool, threading.Event, list]:
-        """(first, event, slot): the first caller answers and fills slot; later ones wait on event."""
+        """(first, event, slot): the first caller answers, fills slot and sets event; a later one reads slot once
+        event is set."""
         with self._lock:
             now = time.monotonic()
             hit = self._by_key.get(key)
