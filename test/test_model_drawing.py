@@ -234,3 +234,71 @@ def test_a_weakly_confirmed_answer_is_searched_again_from_jittered_clouds_and_th
     assert est.estimate(img, clouds)[0].confidence == 0.6 and len(est.inputs) == 3  # the best of three
     est = Scripted([[0.97]])
     assert est.estimate(img, clouds)[0].confidence == 0.97 and len(est.inputs) == 1
+
+
+def test_a_part_placed_wrong_does_not_drag_the_others_off_their_lines(step1) -> None:
+    """The frame's origin (the parts' centroid) is taken along the viewing axis only: the drawing is centred on
+    it, so a leg placed 30 cm off leaves the seat and the other leg where their lines are."""
+    est = DrawingPoseEstimator()
+    drawing = Drawing.from_image(step1["image"])
+    comps, R, t, s = _truth(est, step1, drawing)
+    moved = t.copy()
+    moved[2, 0] += 0.3
+    out = est._depths(comps, R, moved, s, drawing)
+    assert np.abs(out[:, :2] - moved[:, :2]).max() < 1e-9
+    assert abs((out[1, 2] - out[0, 2]) - (t[1, 2] - t[0, 2])) < 0.02
+
+
+def test_a_board_locked_one_thickness_off_is_moved_back(step1) -> None:
+    """The seat moved by its thickness across its faces (its two faces draw two lines that far apart): the
+    thickness moves bring it back and the chamfer drops."""
+    est = DrawingPoseEstimator()
+    drawing = Drawing.from_image(step1["image"])
+    comps, R, t, s = _truth(est, step1, drawing)
+    B = box_frame(comps[0].mesh)
+    ext = np.ptp(np.asarray(comps[0].mesh.vertices) @ B, axis=0)
+    a = int(np.argmin(ext))
+    start = t.copy()
+    start[0] += ext[a] * (R[0] @ B[:, a])
+    f1, conf = est.score(drawing, comps, R, start, s)
+    sol = {"R": R.copy(), "t": start, "s": s, "score": f1, "conf": conf}
+    out = est._thickness_moves(drawing, comps, sol)
+    off = lambda tt: np.linalg.norm((tt[0] - tt[1]) - (t[0] - t[1]))  # noqa: E731 - the seat relative to a leg
+    assert off(out["t"]) < 0.5 * off(start)
+    assert est.chamfer(drawing, comps, out["R"], out["t"], out["s"]) < est.chamfer(drawing, comps, R, start, s)
+
+
+def test_mirror_twins_in_each_others_places_are_swapped_back() -> None:
+    """Two legs alike but not identical (one carries a dowel on its side), found in each other's places: the
+    swap is tried, explains the drawing better, and each leg goes home."""
+    import trimesh
+
+    item = demo_stool()
+    comps_ix = item.tree_steps()[0]
+    parts = sorted(p for c in comps_ix for p in c)
+    meshes = {p: item.meshes[p] for p in parts}
+    leg = comps_ix[2][0]
+    lo, hi = meshes[leg].bounds
+    dowel = trimesh.creation.box([0.012, 0.012, 0.05])
+    dowel.apply_translation([hi[0] + 0.006, 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])])
+    meshes[leg] = trimesh.util.concatenate([meshes[leg], dowel])
+    az, el = sample_view(np.random.default_rng(0))
+    cam = fit_camera(list(meshes.values()), az, el, item.up, size=576, center=surface_centroid(list(meshes.values())))
+    image = render_meshes([meshes[p] for p in parts], cam, part_ids=parts)
+    from m2s_ros.core.mesh import sample_surface
+    ms = [[meshes[c[0]]] for c in comps_ix]
+    clouds = [sample_surface(m[0], 600, seed=k)[0] for k, m in enumerate(ms)]
+    step = {"clouds": clouds, "equiv": [0, 1, 2], "meshes": ms, "cam": cam, "image": image}
+    est = DrawingPoseEstimator()
+    drawing = Drawing.from_image(image)
+    comps, R, t, s = _truth(est, step, drawing)
+    from m2s_ros.core.model.drawing import _aligning, _pose
+    Ta, Tb = _pose(R[1], t[1]), _pose(R[2], t[2])
+    Na, Nb = Tb @ _aligning(comps[1].mesh, comps[2].mesh), Ta @ _aligning(comps[2].mesh, comps[1].mesh)
+    R2, t2 = R.copy(), t.copy()
+    R2[1], t2[1], R2[2], t2[2] = Na[:3, :3], Na[:3, 3], Nb[:3, :3], Nb[:3, 3]
+    f1, conf = est.score(drawing, comps, R2, t2, s)
+    out = est._swap_alike(drawing, comps, {"R": R2, "t": t2, "s": s, "score": f1, "conf": conf})
+    assert out["score"] > f1
+    for k in (1, 2):
+        assert np.linalg.norm(out["t"][k] - t[k]) < 0.02, (k, out["t"][k], t[k])

@@ -52,6 +52,7 @@ OUTLIER_COST = 0.35  # template length off ink costs this much of an inlier (occ
 MAX_SIZE = 256       # px: larger drawings are resized to this (the lines' positions, not their width, matter)
 ORIENT_PX = 3.0      # px a unit of doubled-angle orientation difference counts as, when matching edges to ink
 REFINE_GATES = (8.0, 6.0, 4.0, 3.0, 3.0, 2.0, 2.0, 2.0)  # px: correspondence gates of the joint refinement
+FINE_GATES = (4.0, 3.0, 2.0, 2.0, 1.5, 1.5)  # px: the last refinement's gates, on the drawing at full size
 FREE_MARGIN = 0.02   # F-measure a refinement with each part turned alone must gain over parts turned together
 
 
@@ -202,7 +203,7 @@ class Drawing:
     otree: cKDTree | None = None       # over (u, v, ORIENT_PX * orient)
 
     @classmethod
-    def from_image(cls, image: np.ndarray) -> "Drawing":
+    def from_image(cls, image: np.ndarray, max_size: int = MAX_SIZE) -> "Drawing":
         img = np.asarray(image)
         if img.ndim == 3:
             img = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_BGR2GRAY)
@@ -214,8 +215,8 @@ class Drawing:
             pad[y0:y0 + img.shape[0], x0:x0 + img.shape[1]] = img
             img = pad
         ink = img < 128
-        if img.shape[0] > MAX_SIZE:  # thin lines survive an area resize as grey: keep anything darker than paper
-            img = cv2.resize(img, (MAX_SIZE, MAX_SIZE), interpolation=cv2.INTER_AREA)
+        if img.shape[0] > max_size:  # thin lines survive an area resize as grey: keep anything darker than paper
+            img = cv2.resize(img, (max_size, max_size), interpolation=cv2.INTER_AREA)
             ink = img < 225
         dt = cv2.distanceTransform((~ink).astype(np.uint8), cv2.DIST_L2, 3)
         prox = np.clip(1.0 - (dt - GATE) / GATE, 0.0, 1.0).astype(np.float32) if ink.any() else np.zeros_like(dt)
@@ -382,7 +383,8 @@ class DrawingPoseEstimator:
 
     def __init__(self, network: PoseEstimator | None = None, *, search: bool = True, seed: int = 0,
                  work_size: int = 96, n_scales: int = 28, refine_iters: int = len(REFINE_GATES),
-                 restarts: int = 2, restart_below: float = 0.9, restart_jitter: float = 1e-4):
+                 restarts: int = 2, restart_below: float = 0.9, restart_jitter: float = 1e-4,
+                 fine_size: int = 576):
         self.network = network
         self.search = search
         # multi-start: the search is not convex, and a 10 um change of a cloud can turn a 0.92 answer into a 0.51
@@ -394,6 +396,7 @@ class DrawingPoseEstimator:
         self.work_size = work_size
         self.n_scales = n_scales
         self.refine_iters = refine_iters
+        self.fine_size = fine_size
         self.last_debug: dict = {}
 
     # -- inputs
@@ -478,12 +481,17 @@ class DrawingPoseEstimator:
             sol = self._refine(drawing, comps, sol)
             if sol["score"] < 0.97:
                 sol = self._reseat(drawing, comps, sol)
+            sol = self._swap_alike(drawing, comps, sol)
+            sol = self._rescaled(drawing, comps, sol)
+            sol = self._thickness_moves(drawing, comps, sol)
             sol = self._complete(drawing, comps, sol)
             sol = self._symmetrize(drawing, comps, sol)
+            log.debug("arrangement: F1 %.3f", sol["score"])
             if best is None or sol["score"] > best["score"]:
                 best = sol
         if best is None:
             return self._fallback(comps, net)
+        best = self._refine_fine(image, drawing, comps, best)
         self.last_debug = best
         out = []
         for k, c in enumerate(comps):
@@ -707,7 +715,9 @@ class DrawingPoseEstimator:
 
     @staticmethod
     def _recentre(comps: list[Component], R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """The frame's origin is the area-weighted surface centroid of the drawn parts (the task's convention)."""
+        """The frame's origin is the area-weighted surface centroid of the drawn parts (the task's convention), along
+        the viewing axis only: the drawing is centred on that centroid, so the image already fixes x and y, and a
+        part placed wrong (or hidden) would otherwise drag every other part off its lines."""
         acc, tot = np.zeros(3), 0.0
         for k, c in enumerate(comps):
             tri = c.mesh.triangles
@@ -715,7 +725,9 @@ class DrawingPoseEstimator:
             cen = (a[:, None] * tri.mean(axis=1)).sum(0) / max(a.sum(), 1e-12)
             acc += a.sum() * (R[k] @ cen + t[k])
             tot += a.sum()
-        return t - acc / max(tot, 1e-12)
+        out = t.copy()
+        out[:, 2] -= acc[2] / max(tot, 1e-12)
+        return out
 
     # -- refinement
     def _render(self, comps: list[Component], R: np.ndarray, t: np.ndarray, s: float, S: int):
@@ -768,7 +780,8 @@ class DrawingPoseEstimator:
         free = self._refine_with(drawing, comps, sol, shared=False)
         return free if free["score"] > rigid["score"] + FREE_MARGIN else rigid
 
-    def _refine_with(self, drawing: Drawing, comps: list[Component], sol: dict, shared: bool) -> dict:
+    def _refine_with(self, drawing: Drawing, comps: list[Component], sol: dict, shared: bool,
+                     gates: Sequence[float] | None = None) -> dict:
         S = drawing.size
         R, t, s = sol["R"].copy(), sol["t"].copy(), float(sol["s"])
         f1, conf = self.score(drawing, comps, R, t, s)
@@ -780,7 +793,7 @@ class DrawingPoseEstimator:
         rot_at = [0 if shared else 3 * k for k in range(C)]
         xy_at = [n_rot + 2 * k for k in range(C)]
         n_par = n_rot + 2 * C + 1
-        for gate in REFINE_GATES[: self.refine_iters]:
+        for gate in (REFINE_GATES[: self.refine_iters] if gates is None else gates):
             buf, edge = self._render(comps, R, t, s, S)
             v, u = np.nonzero(edge)
             if len(u) < 6:
@@ -854,7 +867,8 @@ class DrawingPoseEstimator:
             R, t, s = Rn, tn, sn
             f1n, confn = self.score(drawing, comps, R, t, s)
             best = {"R": R.copy(), "t": t.copy(), "s": s, "f1": f1n, "conf": confn, "cost": cost}
-        return {"R": best["R"], "t": best["t"], "s": best["s"], "score": best["f1"], "conf": best["conf"]}
+        return {"R": best["R"], "t": best["t"], "s": best["s"], "score": best["f1"], "conf": best["conf"],
+                "cost": best["cost"]}
 
     # -- parts the drawing hides: completed by symmetry
     def _complete(self, drawing: Drawing, comps: list[Component], sol: dict, threshold: float = 0.85,
@@ -1013,6 +1027,127 @@ class DrawingPoseEstimator:
         d = np.r_[a[:2] / axy, -axy / a[2]]       # in the image along the axis, and across the axis in 3-D
         return d / np.linalg.norm(d)
 
+    def _refine_fine(self, image: np.ndarray, drawing: Drawing, comps: list[Component], sol: dict) -> dict:
+        """A last rigid refinement on the drawing at up to `fine_size` px: at the working size a pixel is ~3 mm
+        and a part's depth follows its image position through the contacts, so parts end 10-20 mm off with a
+        perfect render. Kept only if the fine chamfer drops; the working-size confidences stay."""
+        if self.fine_size <= drawing.size or max(np.shape(image)[:2]) <= drawing.size:
+            return sol
+        fine = Drawing.from_image(image, self.fine_size)
+        k = fine.size / drawing.size
+        start = {"R": sol["R"], "t": sol["t"], "s": float(sol["s"]) * k}
+        before = self.chamfer(fine, comps, start["R"], start["t"], start["s"])
+        start = self._slide_sticks(fine, comps, start)
+        cand = self._refine_with(fine, comps, start, shared=True, gates=FINE_GATES)
+        cand = self._swap_alike(fine, comps, cand, shared=True, gates=FINE_GATES)
+        log.debug("fine refinement at %d px: chamfer %.3f -> %.3f", fine.size, before, cand["cost"])
+        if cand["cost"] >= before - 1e-3:
+            return sol
+        return {**sol, "R": cand["R"], "t": cand["t"], "s": cand["s"] / k}
+
+    def _thickness_moves(self, drawing: Drawing, comps: list[Component], sol: dict, thin: float = 0.25) -> dict:
+        """Each board moved by its thickness across its faces, both ways, and refined: its two parallel faces draw
+        two lines a thickness apart, and a fit can lock each face on the other's line, which a perfect render
+        does not show but a contact then carries into every part it joins. Kept when the truncated chamfer
+        drops."""
+        if "cost" not in sol:
+            sol = {**sol, "cost": self.chamfer(drawing, comps, sol["R"], sol["t"], sol["s"])}
+        for k, c in enumerate(comps):
+            B = box_frame(c.mesh)
+            ext = np.ptp(np.asarray(c.mesh.vertices, float) @ B, axis=0)
+            a = int(np.argmin(ext))
+            if ext[a] >= thin * np.sort(ext)[1]:
+                continue
+            best = sol
+            for sign in (-1.0, 1.0):
+                t = sol["t"].copy()
+                t[k] += sign * ext[a] * (sol["R"][k] @ B[:, a])
+                t = self._depths(comps, sol["R"], t, sol["s"], drawing)
+                # rigid only: the move is a jump between two minima, the parts' relative turns are right (half
+                # the time of the free fit too, measured on the box's five boards)
+                cand = self._refine_with(drawing, comps, {"R": sol["R"], "t": t, "s": sol["s"]}, shared=True)
+                log.debug("component %d moved %+.0f thickness: chamfer %.3f -> %.3f", k, sign, sol["cost"],
+                          cand["cost"])
+                if cand["cost"] < best["cost"] - 0.01 and cand["score"] >= sol["score"] - 0.005:
+                    best = {**sol, **cand}
+            sol = best
+        return sol
+
+    def _slide_sticks(self, drawing: Drawing, comps: list[Component], sol: dict,
+                      steps: Sequence[float] = tuple(np.arange(-0.024, 0.0241, 0.004))) -> dict:
+        """Each stick slid along its blind direction (docs: only its free end shows where it is along its length)
+        to the offset whose render the drawing explains best (truncated chamfer): a line search that the
+        correspondences of the refinement cannot make, the foot's few pixels being outvoted by the long sides."""
+        t = sol["t"].copy()
+        for k, c in enumerate(comps):
+            d = self._blind_direction(c, sol["R"][k])
+            if d is None:
+                continue
+            costs = []
+            for a in steps:
+                tt = t.copy()
+                tt[k] += a * d
+                costs.append(self.chamfer(drawing, comps, sol["R"], tt, sol["s"]))
+            i = int(np.argmin(costs))
+            log.debug("stick %d slid %.0f mm: chamfer %.3f -> %.3f", k, 1000 * steps[i], costs[len(steps) // 2],
+                      costs[i])
+            t[k] += steps[i] * d
+        return {**sol, "t": t}
+
+    def _rescaled(self, drawing: Drawing, comps: list[Component], sol: dict,
+                  factors: Sequence[float] = (0.975, 1.025)) -> dict:
+        """The refinement again from the scale a little smaller and larger (the parts where they are in metres).
+        A board's two parallel faces draw two lines a thickness apart, and a fit a few per cent off in scale locks
+        each part one thickness off to match; the truncated chamfer tells the two minima apart."""
+        if "cost" not in sol:
+            sol = {**sol, "cost": self.chamfer(drawing, comps, sol["R"], sol["t"], sol["s"])}
+        best = sol
+        for fac in factors:
+            cand = self._refine_with(drawing, comps, {"R": sol["R"], "t": sol["t"], "s": float(sol["s"]) * fac},
+                                     shared=True)
+            log.debug("rescaled x%.3f: chamfer %.3f -> %.3f", fac, best["cost"], cand["cost"])
+            if cand["cost"] < best["cost"] - 0.01 and cand["score"] >= best["score"] - 0.005:
+                best = {**sol, **cand}
+        return best
+
+    def _swap_alike(self, drawing: Drawing, comps: list[Component], sol: dict, rel: float = 0.05,
+                    gain: float = 0.01, shared: bool | None = None, gates: Sequence[float] | None = None) -> dict:
+        """Parts alike but not identical (a chair's left and right rails, mirror images) are tried in each other's
+        places, each laid onto the other's box. The search places each part on the lines that fit it best, and
+        mirror twins fit each other's lines nearly as well; at the working size a mirror twin can even score better, so the swap is tried again on the
+        drawing at full size. Kept, refined, when the truncated chamfer drops."""
+        C = len(comps)
+        if "cost" not in sol:
+            sol = {**sol, "cost": self.chamfer(drawing, comps, sol["R"], sol["t"], sol["s"])}
+        pairs = [(a, b) for a in range(C) for b in range(a + 1, C)
+                 if comps[a].equiv != comps[b].equiv and _same_shape(comps[a].mesh, comps[b].mesh, rel)]
+        for a, b in pairs:
+            s = float(sol["s"])
+            Ta, Tb = _pose(sol["R"][a], sol["t"][a]), _pose(sol["R"][b], sol["t"][b])
+            # a mirror twin lies on the other's box in more than one way nearly as well (the truth was the 2nd
+            # and 3rd best on a chair's rails): each part takes, in turn, the one of its best four that the
+            # drawing explains best
+            R, t = sol["R"].copy(), sol["t"].copy()
+            for k, home, other in ((a, Tb, b), (b, Ta, a)):
+                N = home @ _aligning(comps[k].mesh, comps[other].mesh)
+                R[k], t[k] = N[:3, :3], N[:3, 3]
+            for k, home, other in ((a, Tb, b), (b, Ta, a)):
+                tries = []
+                for M in _alignings(comps[k].mesh, comps[other].mesh, 4):
+                    Rk, tk = R.copy(), t.copy()
+                    N = home @ M
+                    Rk[k], tk[k] = N[:3, :3], N[:3, 3]
+                    tk = self._depths(comps, Rk, tk, s, drawing)
+                    tries.append((self.chamfer(drawing, comps, Rk, tk, s), Rk, tk))
+                _, R, t = min(tries, key=lambda x: x[0])
+            cand = self._refine(drawing, comps, {"R": R, "t": t, "s": s}) if shared is None else \
+                self._refine_with(drawing, comps, {"R": R, "t": t, "s": s}, shared=shared, gates=gates)
+            log.debug("swap %d <-> %d at %d px: F1 %.3f -> %.3f, chamfer %.3f -> %.3f", a, b, drawing.size,
+                      sol["score"], cand["score"], sol["cost"], cand["cost"])
+            if cand["cost"] < sol["cost"] - gain and cand["score"] >= sol["score"] - 0.005:
+                sol = {**sol, **cand}
+        return sol
+
     def _reseat(self, drawing: Drawing, comps: list[Component], sol: dict, threshold: float = 0.85) -> dict:
         """Place again, on the lines the others leave, each component whose rendered lines the drawing lacks."""
         S = drawing.size
@@ -1070,18 +1205,29 @@ def _same_shape(a: trimesh.Trimesh, b: trimesh.Trimesh, rel: float = 0.02) -> bo
 
 def _aligning(src: trimesh.Trimesh, dst: trimesh.Trimesh) -> np.ndarray:
     """The rigid transform that lays `src` onto a copy of itself, `dst` (box frames and the best axis turn)."""
+    return _alignings(src, dst, 1)[0]
+
+
+def _alignings(src: trimesh.Trimesh, dst: trimesh.Trimesh, n: int) -> list[np.ndarray]:
+    """The n best distinct transforms that lay `src` onto `dst`, best first (a mirror image lies on its twin in
+    more than one way nearly as well)."""
     Bs, Bd = box_frame(src), box_frame(dst)
     cs, cd = _box_centre(src), _box_centre(dst)
     V = np.asarray(src.vertices, float)
     tree = cKDTree(np.asarray(dst.vertices, float))
-    best, best_d = np.eye(4), np.inf
+    scored = []
     for P in TURNS:
         R = Bd @ P @ Bs.T
         T = _pose(R, cd - R @ cs)
-        d = float(tree.query(transform_points(T, V))[0].max())
-        if d < best_d:
-            best, best_d = T, d
-    return best
+        scored.append((float(tree.query(transform_points(T, V))[0].max()), T))
+    scored.sort(key=lambda x: x[0])
+    out: list[np.ndarray] = []
+    for _, T in scored:
+        if all(np.abs(T[:3, :3] - O[:3, :3]).max() > 1e-6 for O in out):
+            out.append(T)
+        if len(out) >= n:
+            break
+    return out
 
 
 def _box_centre(mesh: trimesh.Trimesh) -> np.ndarray:
