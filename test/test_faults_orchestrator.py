@@ -64,3 +64,42 @@ def test_discovery_is_localhost_unless_widened_explicitly(monkeypatch):
     assert cell_env(5, base={"M2S_DISCOVERY_RANGE": "SUBNET"})["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
     with pytest.raises(ValueError):
         cell_env(5, base={}, discovery_range="everywhere")
+
+
+def test_a_domain_stays_taken_while_any_node_of_its_cell_lives(tmp_path):
+    """The lock is inherited by the nodes: a supervisor killed with its nodes left running still holds the domain,
+    and a second cell is refused with the domain and the way out; the kernel frees it with the last node."""
+    import subprocess
+    import sys
+
+    from m2s_ros.ros.orchestrator import DomainInUseError, DomainLock
+
+    first = DomainLock(97, root=tmp_path)
+    first.acquire()
+    orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], pass_fds=(first.fd,))
+    first.release()  # the supervisor is gone; its node is not
+    try:
+        with pytest.raises(DomainInUseError, match="ROS domain 97 is in use"):
+            DomainLock(97, root=tmp_path).acquire(wait_s=0.3)
+    finally:
+        orphan.kill()
+        orphan.wait()
+    again = DomainLock(97, root=tmp_path)
+    again.acquire(wait_s=2.0)
+    again.release()
+
+
+def test_a_second_cell_in_a_taken_domain_starts_nothing(tmp_path):
+    from m2s_ros.ros.orchestrator import DomainInUseError, DomainLock
+
+    held = DomainLock(96)
+    held.acquire()
+    orch = Orchestrator(nodes=["assembly_executive"], run_dir=tmp_path, domain_id=96)
+    orch.domain_wait_s = 0.3
+    try:
+        with pytest.raises(DomainInUseError):
+            orch.start(timeout=5.0)
+        assert all(n.proc is None for n in orch.nodes)
+    finally:
+        held.release()
+        orch.stop()

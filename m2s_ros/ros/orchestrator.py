@@ -54,6 +54,52 @@ class NodeStartError(RuntimeError):
     """A node that did not come up; the message holds its last log lines."""
 
 
+class DomainInUseError(NodeStartError):
+    """Another cell of this checkout (or nodes it left behind) runs in the same ROS domain."""
+
+
+class DomainLock:
+    """One cell a domain, per checkout: an exclusive flock on runs/.domains/<id>.lock that every node inherits, so
+    it is held while any node of the cell lives, orphans left by a killed supervisor included, and the kernel drops
+    it when the last one dies (kill -9 too). Two cells in one domain see each other's services and topics: the
+    second would corrupt the first's job."""
+
+    def __init__(self, domain_id: int, root: Path | None = None):
+        self.path = (root or REPO_ROOT / "runs" / ".domains") / f"{int(domain_id)}.lock"
+        self.domain_id = int(domain_id)
+        self.fd: int | None = None
+
+    def acquire(self, wait_s: float = 10.0) -> None:
+        """Take the lock, waiting up to `wait_s` for a cell that is stopping; DomainInUseError otherwise."""
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
+                    os.close(fd)
+                    raise DomainInUseError(
+                        f"ROS domain {self.domain_id} is in use by another cell of this checkout ({holder or 'pid ?'}; "
+                        f"its nodes hold {self.path}): stop it (check `ps -eo pid,cmd | grep m2s_ros.nodes`) or "
+                        "choose another domain (--domain-id / ROS_DOMAIN_ID)") from None
+                time.sleep(0.2)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"orchestrator pid {os.getpid()} since {time.strftime('%H:%M:%S')}".encode(), 0)
+        self.fd = fd
+
+    def release(self) -> None:
+        """Our own hold; the nodes' copies go when they exit."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
 @dataclass
 class ManagedNode:
     name: str
@@ -146,6 +192,8 @@ class Orchestrator:
         self.env["M2S_CELL_RUN_DIR"] = str(self.run_dir)  # where restarted nodes find their run-time state
         self._stopping = threading.Event()
         self._lock = threading.Lock()
+        self._domain_lock = DomainLock(self.domain_id)
+        self.domain_wait_s = 10.0  # for a cell of this checkout that is still stopping in the domain
         self._events = open(self.run_dir / "orchestrator.jsonl", "a")
         self._ctx: Context | None = None
         self._probe = None
@@ -173,6 +221,7 @@ class Orchestrator:
         node.proc = subprocess.Popen(
             cmd, stdout=node.log_file, stderr=subprocess.STDOUT, env=self.env, cwd=str(REPO_ROOT),
             start_new_session=True,  # Ctrl-C in the terminal reaches the orchestrator only; it stops nodes in order
+            pass_fds=(self._domain_lock.fd,) if self._domain_lock.fd is not None else (),  # held while it lives
         )
         self._event("spawn", node=node.name, pid=node.proc.pid)
 
@@ -200,7 +249,9 @@ class Orchestrator:
             node.destroy_client(client)
 
     def start(self, timeout: float = 90.0) -> None:
-        """Start all nodes, then wait until each answers; raise NodeStartError with the log tail otherwise."""
+        """Start all nodes, then wait until each answers; raise NodeStartError with the log tail otherwise, and
+        DomainInUseError, before anything starts, when another cell of this checkout runs in the domain."""
+        self._domain_lock.acquire(self.domain_wait_s)
         for n in self.nodes:
             self._spawn(n)
         deadline = time.monotonic() + timeout
@@ -319,6 +370,7 @@ class Orchestrator:
                     self._event("stopped", node=n.name, code=n.proc.returncode)
                 if n.log_file:
                     n.log_file.close()
+        self._domain_lock.release()
         if self._graph_cache is not None:
             self._graph_cache.remove()
         if self._probe is not None:

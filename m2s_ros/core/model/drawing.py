@@ -871,7 +871,7 @@ class DrawingPoseEstimator:
                 "cost": best["cost"]}
 
     # -- parts the drawing hides: completed by symmetry
-    def _complete(self, drawing: Drawing, comps: list[Component], sol: dict, threshold: float = 0.85,
+    def _complete(self, drawing: Drawing, comps: list[Component], sol: dict, threshold: float = 0.9,
                   max_pen: float = 0.002) -> dict:
         """A component that the drawing does not support, sits inside another or touches none, is placed where a
         copy of it already stands, turned by a symmetry of the base's largest part (a stool's fourth leg, hidden behind the
