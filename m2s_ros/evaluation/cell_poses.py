@@ -7,6 +7,8 @@ equivalence. The truth (the design: every part at its item-frame place) is used 
 component, the position (mm) and rotation (deg) error of its pose relative to the step's base, up to the meshes'
 symmetries and swaps of identical components (`demo_step_errors`); `within_capture` is the share within the world's
 capture range (10 mm, 5 deg), `steps_ok` the share of steps with every component within it. CPU seconds per step.
+Each failed step is told apart by `truth_beside_answer`: "search" when the truth explains the drawing better than
+the answer, "drawing" when the drawing cannot tell them apart.
 The main job is `demo_stool` at layout seed 3; report other seeds as unseen.
 
 `--json`: the last line is one JSON object {item: {metric: value}, "all": {...}}.
@@ -21,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from m2s_ros.core.assembly.prepare import STEP_IMAGE_SIZE, step_drawing
+from m2s_ros.core.assembly.prepare import STEP_IMAGE_SIZE, step_camera, step_drawing
 from m2s_ros.core.assembly.symmetry import mesh_symmetries
 from m2s_ros.core.geometry import invert
 from m2s_ros.core.mesh import sample_surface
@@ -66,6 +68,33 @@ def relative_errors(P: np.ndarray, equiv: Sequence[int], base: int, syms: Sequen
     return best[1]
 
 
+def truth_beside_answer(est: Any, image: np.ndarray, cam: Any, clouds: Sequence[np.ndarray], equiv: Sequence[int],
+                        meshes: Sequence[Sequence[Any]], poses: Sequence[Any]) -> dict[str, Any]:
+    """The truth scored with the estimator's own render score beside its answer, on the drawing at full size
+    (truncated two-way chamfer, px; lower is better): `miss` is "search" where the truth explains the drawing
+    better (the search missed it) and "drawing" where it does not (the drawing cannot tell them apart), for
+    the drawing-decided estimators only. Scoring only: the estimator never sees the truth."""
+    from m2s_ros.core.model.drawing import Drawing, DrawingPoseEstimator
+
+    if not isinstance(est, DrawingPoseEstimator):
+        return {}
+    comps = est._components(clouds, equiv, meshes)
+    drawing = Drawing.from_image(image, max(np.shape(image)[:2]))
+    s_true = cam.scale * drawing.size / np.shape(image)[0]
+    T_true = [cam.T_cam_world @ c.T_in_canon for c in comps]
+    R_true = np.stack([T[:3, :3] for T in T_true])
+    t_true = np.stack([T[:3, 3] for T in T_true])
+    # the answer's scale is its own (the drawing's is not given): the one the search settled on, at full size
+    s_ans = float(est.last_debug.get("s", s_true)) * drawing.size / Drawing.from_image(image).size \
+        if est.last_debug else s_true
+    R_ans = np.stack([p.T_cam_canon[:3, :3] for p in poses])
+    t_ans = np.stack([p.T_cam_canon[:3, 3] for p in poses])
+    truth = est.chamfer(drawing, comps, R_true, t_true, s_true)
+    answer = est.chamfer(drawing, comps, R_ans, t_ans, s_ans)
+    return {"truth_chamfer": round(truth, 3), "answer_chamfer": round(answer, 3),
+            "miss": "search" if truth < answer - 0.01 else "drawing"}
+
+
 def evaluate(items: Sequence[str], seeds: Sequence[int], method: str = "ours", progress: bool = False
              ) -> tuple[dict[str, dict[str, float]], list[dict[str, Any]]]:
     """({item: metrics, "all": metrics}, per-step rows)."""
@@ -83,6 +112,7 @@ def evaluate(items: Sequence[str], seeds: Sequence[int], method: str = "ours", p
             for k, comps in enumerate(item.tree_steps()):
                 parts = sorted(p for c in comps for p in c)
                 image = step_drawing(item, parts, seed=seed + 1000 * (k + 1), size=STEP_IMAGE_SIZE)
+                cam = step_camera(item, parts, seed=seed + 1000 * (k + 1), size=STEP_IMAGE_SIZE)
                 meshes = [[item.meshes[p] for p in c] for c in comps]
                 clouds = [np.concatenate([sample_surface(m, 600, seed=seed + 17 * p)[0] for m, p in zip(ms, c)])
                           for ms, c in zip(meshes, comps)]
@@ -98,7 +128,8 @@ def evaluate(items: Sequence[str], seeds: Sequence[int], method: str = "ours", p
                 rows.append({"item": name, "seed": seed, "step": k + 1, "components": len(comps), "cpu_s": cpu,
                              "errors_mm": [round(te * 1000, 1) for te, _ in others],
                              "errors_deg": [round(float(np.degrees(re)), 2) for _, re in others],
-                             "within": ok, "confidence": [round(float(p.confidence), 3) for p in poses]})
+                             "within": ok, "confidence": [round(float(p.confidence), 3) for p in poses],
+                             **truth_beside_answer(est, image, cam, clouds, equiv, meshes, poses)})
                 if progress:
                     log.info("%s seed %d step %d: %s mm, %.1f s", name, seed, k + 1, rows[-1]["errors_mm"], cpu)
     out: dict[str, dict[str, float]] = {}
@@ -110,7 +141,10 @@ def evaluate(items: Sequence[str], seeds: Sequence[int], method: str = "ours", p
                     "within_capture": float(np.mean(comps)) if comps else float("nan"),
                     "steps_ok": float(np.mean([all(r["within"]) for r in sel])) if sel else float("nan"),
                     "median_mm": float(np.median(mm)) if mm else float("nan"),
-                    "cpu_s_median": float(np.median([r["cpu_s"] for r in sel])) if sel else float("nan")}
+                    "cpu_s_median": float(np.median([r["cpu_s"] for r in sel])) if sel else float("nan"),
+                    # failed steps by why: the search missed a truth that explains the drawing better, or not
+                    "failed_search": sum(not all(r["within"]) and r.get("miss") == "search" for r in sel),
+                    "failed_drawing": sum(not all(r["within"]) and r.get("miss") == "drawing" for r in sel)}
     return out, rows
 
 
@@ -128,9 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"step poses on the cell's own drawings ({a.method}; seeds {seeds}); capture 10 mm / 5 deg relative to "
           "the step's base")
     print(markdown_table(["item", "steps", "components", "within_capture", "steps_ok", "median error (mm)",
-                          "CPU s/step (median)"],
+                          "CPU s/step (median)", "failed: search / drawing"],
                          [[key, str(m["steps"]), str(m["components"]), f"{m['within_capture']:.2f}",
-                           f"{m['steps_ok']:.2f}", f"{m['median_mm']:.1f}", f"{m['cpu_s_median']:.1f}"]
+                           f"{m['steps_ok']:.2f}", f"{m['median_mm']:.1f}", f"{m['cpu_s_median']:.1f}",
+                           f"{m['failed_search']} / {m['failed_drawing']}"]
                           for key, m in out.items()]))
     if a.json:
         print(json.dumps({**out, "_rows": rows}, default=float))

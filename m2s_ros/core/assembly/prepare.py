@@ -13,7 +13,8 @@ import numpy as np
 from m2s_ros.core.assembly.job import Job
 from m2s_ros.core.cell_config import REPO_ROOT, CellConfig
 from m2s_ros.core.furniture.item import Item, load_item, write_item
-from m2s_ros.core.furniture.render import fit_camera, render_manual, render_meshes, sample_view, surface_centroid
+from m2s_ros.core.furniture.render import (Camera, fit_camera, render_manual, render_meshes, sample_view,
+                                           surface_centroid)
 from m2s_ros.core.geometry import pose_from_json, pose_to_json
 
 log = logging.getLogger(__name__)
@@ -60,12 +61,17 @@ def materialise_item(ref: str, cache: Path) -> tuple[Item, Path]:
     return item, out
 
 
-def step_drawing(item: Item, parts: list[int], seed: int, size: int = STEP_IMAGE_SIZE) -> np.ndarray:
-    """A manual-style drawing of `parts` in assembled pose, framed as the pose dataset frames its views."""
+def step_camera(item: Item, parts: list[int], seed: int, size: int = STEP_IMAGE_SIZE) -> Camera:
+    """The manual camera of a step drawing: the seeded view, framed as the pose dataset frames its views (an
+    evaluation scores against it; the estimator never gets it)."""
     meshes = [item.meshes[p] for p in parts]
     az, el = sample_view(np.random.default_rng(seed))
-    cam = fit_camera(meshes, az, el, item.up, size=size, center=surface_centroid(meshes))
-    return render_meshes(meshes, cam, part_ids=parts)
+    return fit_camera(meshes, az, el, item.up, size=size, center=surface_centroid(meshes))
+
+
+def step_drawing(item: Item, parts: list[int], seed: int, size: int = STEP_IMAGE_SIZE) -> np.ndarray:
+    """A manual-style drawing of `parts` in assembled pose, through `step_camera`."""
+    return render_meshes([item.meshes[p] for p in parts], step_camera(item, parts, seed, size), part_ids=parts)
 
 
 def step_images_for_graph(graph: dict, item: Item, manual_dir: Path, seed: int = 0) -> dict[int, Path]:

@@ -446,6 +446,7 @@ class DrawingPoseEstimator:
                  meshes: Sequence[Sequence[trimesh.Trimesh]] | None = None) -> list[ComponentPose]:
         """Poses of the components in the drawing's camera frame, each with the drawing's confidence."""
         best = self._estimate_once(image, clouds, equiv, meshes)
+        debug = self.last_debug
         rng = np.random.default_rng(self.seed)
         for _ in range(self.restarts):
             if min(p.confidence for p in best) >= self.restart_below:
@@ -453,12 +454,14 @@ class DrawingPoseEstimator:
             jittered = [np.asarray(c, float) + rng.normal(0.0, self.restart_jitter, np.shape(c)) for c in clouds]
             again = self._estimate_once(image, jittered, equiv, meshes)
             if min(p.confidence for p in again) > min(p.confidence for p in best):
-                best = again
+                best, debug = again, self.last_debug
+        self.last_debug = debug  # the kept answer's (its scale: what an evaluation scores it at)
         return best
 
     def _estimate_once(self, image: np.ndarray, clouds: Sequence[np.ndarray], equiv: Sequence[int] | None = None,
                        meshes: Sequence[Sequence[trimesh.Trimesh]] | None = None) -> list[ComponentPose]:
         PoseEstimator._check_inputs(image, clouds, equiv)
+        self.last_debug = {}
         comps = self._components(clouds, equiv, meshes)
         drawing = Drawing.from_image(image)
         net = self.network.estimate(image, clouds, equiv) if self.network is not None else None
