@@ -1117,8 +1117,9 @@ class DrawingPoseEstimator:
                     gain: float = 0.01, shared: bool | None = None, gates: Sequence[float] | None = None) -> dict:
         """Parts alike but not identical (a chair's left and right rails, mirror images) are tried in each other's
         places, each laid onto the other's box. The search places each part on the lines that fit it best, and
-        mirror twins fit each other's lines nearly as well; at the working size a mirror twin can even score better, so the swap is tried again on the
-        drawing at full size. Kept, refined, when the truncated chamfer drops."""
+        mirror twins fit each other's lines nearly as well; at the working size a mirror twin can even score
+        better, so the swap is tried again on the drawing at full size. Kept, refined, when the truncated chamfer
+        drops."""
         C = len(comps)
         if "cost" not in sol:
             sol = {**sol, "cost": self.chamfer(drawing, comps, sol["R"], sol["t"], sol["s"])}
