@@ -99,7 +99,7 @@ def save_drawing_search_picture(out: str | Path, seed: int = 0, size: int = 576)
 
     from m2s_ros.core.furniture.dataset import component_cloud, part_samples
     from m2s_ros.core.furniture.generator import demo_stool
-    from m2s_ros.core.furniture.render import fit_camera, render_meshes, sample_view, surface_centroid
+    from m2s_ros.core.assembly.prepare import step_drawing
     from m2s_ros.core.geometry import invert, transform_points
     from m2s_ros.core.model.drawing import Correlator, Drawing, DrawingPoseEstimator, EdgeModel, estimate_views, \
         view_rotation
@@ -107,10 +107,7 @@ def save_drawing_search_picture(out: str | Path, seed: int = 0, size: int = 576)
     item = demo_stool()
     comps = item.tree_steps()[1]
     parts = sorted(p for c in comps for p in c)
-    meshes = [item.meshes[p] for p in parts]
-    az, el = sample_view(np.random.default_rng(seed))
-    cam = fit_camera(meshes, az, el, item.up, size=size, center=surface_centroid(meshes))
-    image = render_meshes(meshes, cam, part_ids=parts)
+    image = step_drawing(item, parts, seed, size)
     samples = part_samples(item, 800)
     clouds = [component_cloud(item, c, samples, 800) for c in comps]
     comp_meshes = [[item.meshes[p] for p in c] for c in comps]
