@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -64,6 +65,41 @@ def test_cell_up_and_down(tmp_path):
     assert up.returncode == 0, out
     assert (tmp_path / "cell_sim.log").exists()
     assert not graph_cache_file(DOMAIN).exists()  # a stopped cell leaves no cache to be trusted
+
+
+# before the module's `sim` cell comes up: a second cell beside the demo's nine nodes slows its start on 2 cores
+def test_a_terminated_demo_stops_its_nodes(tmp_path):
+    """SIGTERM to `m2s-cell demo` (as `timeout` sends it) stops every node it started: none is left running."""
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN + 1)}
+    demo = subprocess.Popen([sys.executable, "-m", "m2s_ros.cli.cell", "demo", "--domain-id", str(DOMAIN + 1)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read() -> None:  # a reader thread: a blocking readline would outlast any deadline
+        for line in demo.stdout:
+            lines.append(line)
+            if "cell up" in line:
+                up.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    # longer than the orchestrator's own 120 s start timeout, so that a node that never came up is named below
+    deadline = time.monotonic() + 200
+    while not up.is_set() and demo.poll() is None and time.monotonic() < deadline:
+        up.wait(0.5)
+    if not up.is_set():
+        demo.kill()
+        demo.wait(timeout=30)
+    assert up.is_set(), "the demo's cell did not come up:\n" + "".join(lines[-40:])
+    logs = next(ln for ln in lines if "cell up" in ln).split("logs: ")[-1].rstrip(")\n")
+    from pathlib import Path
+
+    pids = json.loads((Path(logs) / "cell.json").read_text())["nodes"].values()
+    demo.send_signal(signal.SIGTERM)
+    assert demo.wait(timeout=60) == 130, "".join(lines[-40:])
+    time.sleep(1.0)
+    alive = [p for p in pids if Path(f"/proc/{p}").exists() and "zombie" not in Path(f"/proc/{p}/status").read_text()]
+    assert not alive, f"nodes left running: {alive}"
 
 
 @pytest.fixture(scope="module")
@@ -137,28 +173,3 @@ def test_param_list_and_describe(sim):
     info = json.loads(r.stdout.strip().splitlines()[-1])
     assert info["name"] == "physics_hz" and info["value"] == 240.0 and info["type"] == "double"
     assert _m2s("param", "describe", "cell_sim", "no_such_param").returncode == 1
-
-
-def test_a_terminated_demo_stops_its_nodes(tmp_path):
-    """SIGTERM to `m2s-cell demo` (as `timeout` sends it) stops every node it started: none is left running."""
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN + 1)}
-    demo = subprocess.Popen([sys.executable, "-m", "m2s_ros.cli.cell", "demo", "--domain-id", str(DOMAIN + 1)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    logs = None
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        line = demo.stdout.readline()
-        if "cell up" in line:
-            logs = line.split("logs: ")[-1].rstrip(")\n")
-            break
-        if demo.poll() is not None:
-            break
-    assert logs, "the demo's cell did not come up"
-    from pathlib import Path
-
-    pids = json.loads((Path(logs) / "cell.json").read_text())["nodes"].values()
-    demo.send_signal(signal.SIGTERM)
-    assert demo.wait(timeout=60) == 130
-    time.sleep(1.0)
-    alive = [p for p in pids if Path(f"/proc/{p}").exists() and "zombie" not in Path(f"/proc/{p}/status").read_text()]
-    assert not alive, f"nodes left running: {alive}"
