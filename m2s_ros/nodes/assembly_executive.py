@@ -61,6 +61,10 @@ PARAMS = (
     ParamSpec("in_hand_max_shift", 0.008, "m: a part seen in the hand further than this from where the pick put it "
               "has slipped: it is set back down where it lay and picked again (once)", range=(0.001, 0.05),
               live=True),
+    ParamSpec("in_hand_keep_shift", 0.03, "m: a part seen off again after it was set back and picked again is held "
+              "as seen, its place planned from there, up to this far from where the pick put it: the same offset "
+              "twice is where perception had it on the table, not a slip (a leg behind the stool's seat: 14 then "
+              "10 mm); 0: never", range=(0.0, 0.05), live=True),
     ParamSpec("insertion_search_step", 0.007, "m between the tries of the insertion search: a part the world does "
               "not take is backed off and inserted again at offsets across the insertion axis (rings of 6, 12, ...), "
               "as a compliant insertion finds its hole; only the world's yes or no is used. 0: no search",
@@ -112,6 +116,8 @@ class RosCellPort:
         self.fastened: list[list[str]] = []  # simulator part pairs fastened so far
         self.clamped: dict[str, str] = {}  # base body -> its sim part clamped to the table
         self.seen_in_hand: dict[str, np.ndarray] = {}  # body -> T_world_body seen after the lift (look_in_hand)
+        self.set_back: set[str] = set()  # bodies set back down after a slip: the next pick's look may keep them
+        self._last_shift_mm = 0.0  # the last look in the hand's loosening shift
         self._scene: tuple[str | None, dict[str, Any]] | None = None  # (planner's scene_id, the scene last set)
 
     # -- helpers --------------------------------------------------------------------------------------------------
@@ -390,7 +396,15 @@ class RosCellPort:
                 raise StepFailure("grasp_slipped", f"{arm} lifted nothing: {body.id} slipped out of the grasp")
         if self.node.look_in_hand and plan.get("held_pose"):
             slipped = self._look_in_hand(arm, body, plan["held_pose"], plan.get("grasp") or {})
+            again = body.id in self.set_back
+            self.set_back.discard(body.id)
+            if slipped is not None and again and self._last_shift_mm <= 1e3 * self.node.in_hand_keep_shift:
+                # off again after it was set back where it lay: it is firmly held where it is seen
+                self.seen_in_hand[body.id] = slipped
+                self.record.event("held_as_seen", body=body.id, arm=arm, shift_mm=round(self._last_shift_mm, 2))
+                return
             if slipped is not None and lay is not None:
+                self.set_back.add(body.id)
                 self._set_back(arm, body, lay, slipped)
                 raise StepFailure("grasp_slipped", f"{body.id} sits in {arm}'s hand far from where the pick put it; "
                                                    "set back down where it lay")
@@ -426,9 +440,12 @@ class RosCellPort:
             return
         shift_mm = float(rep.get("shift_mm", 0.0))
         if rep.get("shift_xyz_mm") and grasp.get("pose"):
-            shift_mm = loosening_shift(np.asarray(rep["shift_xyz_mm"], float), pose_from_json(grasp["pose"]),
-                                       str(grasp.get("kind", "")))
+            T_tool = pose_from_json(grasp["pose"])
+            shift_mm = loosening_shift(np.asarray(rep["shift_xyz_mm"], float), T_tool, str(grasp.get("kind", "")))
             fields["loosening_mm"] = round(shift_mm, 2)
+            # in the tool frame (x along a stick or a board's edge, y closing, z approach): which way it moved
+            fields["shift_tool_mm"] = [round(float(v), 1) for v in T_tool[:3, :3].T @ np.asarray(rep["shift_xyz_mm"])]
+        self._last_shift_mm = shift_mm
         if shift_mm > 1e3 * self.node.in_hand_max_shift:
             # 33 of 35 looks in session 8 moved the grasp 0.3-5 mm; after a 15 mm one a leg was pressed on 30 deg
             # askew, after a 28 mm one it fell: held like that it is set back down and taken again
