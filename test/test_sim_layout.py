@@ -161,3 +161,13 @@ def test_a_cached_layout_is_redrawn_when_the_cell_changes(cell, tmp_path):
     assert len(list((tmp_path / "items").rglob("layout_seed3_*.json"))) == 2  # drawn again, not read back
     for pid in a.layout:
         np.testing.assert_allclose(a.layout[pid], again.layout[pid], atol=1e-6)  # read back from the cache
+
+
+def test_a_stool_layout_that_fits_only_on_a_late_draw_is_still_laid_out(cell):
+    """Layout seed 105's stool fits on its 14th draw (the four legs turned at random fill the shared band): the job is
+    laid out, not refused as 'does not fit'."""
+    from m2s_ros.core.assembly.prepare import draw_layout
+    from m2s_ros.core.furniture.generator import demo_stool
+
+    layout = draw_layout(demo_stool(), cell, 105)
+    assert sorted(layout) == ["p0", "p1", "p2", "p3", "p4"]

@@ -20,6 +20,7 @@ from m2s_ros.core.geometry import pose_from_json, pose_to_json
 log = logging.getLogger(__name__)
 
 STEP_IMAGE_SIZE = 576  # the manual drawings' resolution (the paper's); the estimator resizes to its own
+LAYOUT_DRAWS = 40  # table layouts drawn for a job before its parts are said not to fit
 
 
 @dataclass
@@ -93,7 +94,7 @@ def step_images_for_graph(graph: dict, item: Item, manual_dir: Path, seed: int =
 
 def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> PreparedJob:
     """Item folder, manual pages (rendered when the job says `render`) and the seeded table layout."""
-    from m2s_ros.core.sim.layout import LAYOUT_VERSION, random_layout
+    from m2s_ros.core.sim.layout import LAYOUT_VERSION
 
     cache = cache or (REPO_ROOT / "runs" / "items")
     item, item_dir = materialise_item(job.item, cache)
@@ -112,19 +113,25 @@ def prepare_job(job: Job, cell: CellConfig, cache: Path | None = None) -> Prepar
     if layout_file.exists():
         layout = {k: pose_from_json(v) for k, v in json.loads(layout_file.read_text()).items()}
     else:
-        meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
-        base = f"p{_largest_part(item)}"
-        layout = None
-        for attempt in range(8):  # a draw whose parts do not fit on the table is redrawn (seeded, so repeatable)
-            try:
-                layout = random_layout(meshes, cell, seed=job.layout_seed + 7919 * attempt, base_part=base)
-                break
-            except ValueError as e:
-                log.info("layout seed %d: %s; drawing again", job.layout_seed + 7919 * attempt, e)
-        if layout is None:
-            raise ValueError(f"job {job.name}: the parts of {item.name} do not fit on the table in 8 layouts")
+        layout = draw_layout(item, cell, job.layout_seed, job.name)
         layout_file.write_text(json.dumps({k: pose_to_json(v) for k, v in layout.items()}, indent=1))
     return PreparedJob(job, item, item_dir, manual_dir, layout)
+
+
+def draw_layout(item: Item, cell: CellConfig, seed: int, job_name: str = "") -> dict[str, np.ndarray]:
+    """The item's parts laid out on the table for layout `seed`; ValueError when no draw fits."""
+    from m2s_ros.core.sim.layout import random_layout
+
+    meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
+    base = f"p{_largest_part(item)}"
+    # a draw whose parts do not fit on the table is redrawn (seeded, so repeatable; earlier draws unchanged):
+    # the stool's four 0.43 m legs, each turned at random, needed up to 14 draws over layout seeds 100-159
+    for attempt in range(LAYOUT_DRAWS):
+        try:
+            return random_layout(meshes, cell, seed=seed + 7919 * attempt, base_part=base)
+        except ValueError as e:
+            log.info("layout seed %d: %s; drawing again", seed + 7919 * attempt, e)
+    raise ValueError(f"job {job_name}: the parts of {item.name} do not fit on the table in {LAYOUT_DRAWS} layouts")
 
 
 def _largest_part(item: Item) -> int:
