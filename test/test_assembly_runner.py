@@ -366,3 +366,40 @@ def test_a_step_places_its_parts_bottom_up(tmp_path):
                    manual_images={0: image}, arms=["left_arm"], points_per_component=512).run()
     places = [c.split()[-1] for c in cell.calls if c.startswith("place")]
     assert places == ["p2", "p1"], cell.calls
+
+
+def test_identical_legs_leave_each_later_leg_a_slot_an_arm_reaching_it_reaches(tmp_path):
+    """A square seat's symmetric variants put the first step's two legs on any side. Two later legs lie where only
+    one arm reaches each (far left, far right); the first two lie front and back, which both arms reach: the first
+    step takes the front or the back pair of corners, so each later leg has a slot on its own arm's side."""
+    seat = trimesh.creation.box((0.3, 0.3, 0.02))
+    seat.apply_translation((0, 0, 0.45))
+    meshes = {0: seat}
+    for i, (x, y) in enumerate([(-0.13, -0.13), (0.13, -0.13), (0.13, 0.13), (-0.13, 0.13)], start=1):
+        leg = trimesh.creation.box((0.035, 0.035, 0.44))
+        leg.apply_translation((x, y, 0.22))
+        meshes[i] = leg
+    graph = {"steps": [{"id": 0, "children": [[0], [1], [2]]}, {"id": 1, "children": [[0, 1, 2], [3], [4]]}],
+             "equivalence": [[1, 2, 3, 4]]}
+    lie = {1: (0.03, 0.26), 2: (-0.03, -0.26), 3: (0.33, -0.04), 4: (-0.33, 0.06)}
+    cell = FakeCell(meshes)
+    cell.world["p0"] = np.eye(4)
+    for k, (x, y) in lie.items():  # lying on the table along y, its centre at (x, y)
+        T = make_pose((x, y, 0.0175), Rotation.from_euler("x", 90, degrees=True).as_quat())
+        cell.world[f"p{k}"] = T @ make_pose(-meshes[k].centroid)
+    placed = {}
+    original = cell.place
+
+    def place(arm, body, T):
+        placed[body.id] = transform_points(T, meshes[int(body.id[1:])].centroid[None])[0]
+        original(arm, body, T)
+
+    cell.place = place
+    r = AssemblyRunner(port=cell, record=RunRecord(tmp_path / "run"), meshes=meshes, graph=graph, manual_images={},
+                       arms=["left_arm", "right_arm"], points_per_component=512, pose_source="ground_truth",
+                       arm_bases={"left_arm": (-0.55, 0.0), "right_arm": (0.55, 0.0)}, reach=0.68)
+    assert r.run()["steps_done"] == 2
+    first = np.sign([placed["p1"][1], placed["p2"][1]])
+    assert first[0] == first[1], placed  # one pair of corners: front or back, not one side of the table
+    # the later legs each went to the corner on their own side
+    assert placed["p3"][0] > 0 > placed["p4"][0], placed

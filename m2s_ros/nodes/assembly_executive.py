@@ -33,6 +33,7 @@ from m2s_ros.core.planning.grasps import loosening_shift
 from m2s_ros.core.cell_config import REPO_ROOT
 from m2s_ros.core.geometry import pose_from_json, pose_to_json
 from m2s_ros.core.perception import imaging
+from m2s_ros.core.sim.layout import reachable_region
 from m2s_ros.ros.framework import QOS_LATCHED, JsonServiceError, M2SNode, ParamSpec, pose_array, run_node
 
 # motion-planner failure codes -> the run report's reasons
@@ -949,7 +950,9 @@ class AssemblyExecutive(M2SNode):
             progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel,
             table_size=self.cell.table_size, min_pose_confidence=job.min_pose_confidence,
             search_step=0.0 if port.hardware else float(self.insertion_search_step),
-            search_rings=int(self.insertion_search_rings))
+            search_rings=int(self.insertion_search_rings),
+            arm_bases={a: self.cell.arms[a].base[:3, 3] for a in job.arms if a in self.cell.arms},
+            reach=reachable_region(self.cell)[2])
         summary = runner.run()
         self._save_world(prepared, record)
         seconds = round(time.monotonic() - t0, 1)

@@ -134,7 +134,8 @@ class AssemblyRunner:
                  points_per_component: int = 1024, seed: int = 0,
                  progress: Callable[[int, int, str, str], None] | None = None,
                  cancel: threading.Event | None = None, table_size: Sequence[float] | None = None,
-                 min_pose_confidence: float = 0.5, search_step: float = 0.0, search_rings: int = 2):
+                 min_pose_confidence: float = 0.5, search_step: float = 0.0, search_rings: int = 2,
+                 arm_bases: dict[str, Sequence[float]] | None = None, reach: float | None = None):
         self.port, self.record, self.meshes, self.graph = port, record, meshes, graph
         self.manual_images, self.arms = manual_images, arms
         self.pose_source = pose_source
@@ -146,6 +147,11 @@ class AssemblyRunner:
         # x, y extents of the table top (centred on the world origin, top at z = 0): where parts may be set down
         # for the other arm; None: no hand-over
         self.table_xy = None if table_size is None else np.asarray(table_size, float)[:2]
+        # x, y of each arm's base and the horizontal reach (the layout's): a slot no arm that reaches the part's
+        # place reaches costs a hand-over when identical parts are given their slots; None: travel only
+        self.arm_xy = None if not arm_bases or reach is None else np.array([np.asarray(b, float)[:2]
+                                                                            for b in arm_bases.values()])
+        self.reach = float(reach or 0.0)
         self.steps = [StepSpec(i + 1, int(s["id"]), [sorted(int(p) for p in c) for c in s["children"]])
                       for i, s in enumerate(graph["steps"])]
         state = record.load_state()
@@ -299,6 +305,7 @@ class AssemblyRunner:
         spacing = float(np.sqrt(sum(self.meshes[p].area for p in base.parts) / len(actual)))
         tol = max(0.005, 1.5 * spacing)
         best, best_key = None, None
+        later = self._later_twins(comps, poses)
         for p in base.parts:
             # whichever symmetric variant the base was registered in, the one that keeps the item above the
             # table is among these
@@ -309,9 +316,13 @@ class AssemblyRunner:
                 targets = {c.id: T_item @ invert(c.offsets[c.parts[0]]) for c in comps if c.id != base.id}
                 targets = self.assign_identical(comps, base, targets, poses)
                 lowest = min((self._lowest_point(c, targets[c.id]) for c in comps if c.id != base.id), default=0.0)
-                travel = sum(float(np.linalg.norm((self._centre(c.parts[0], targets[c.id])
-                                                   - self._centre(c.parts[0], poses[c.id]))[:2]))
+                travel = sum(self._slot_cost(self._centre(c.parts[0], poses[c.id]),
+                                             self._centre(c.parts[0], targets[c.id]))
                              for c in comps if c.id != base.id)
+                # and the slots it leaves to the movers' twins of later steps, from where they lie: two legs put
+                # on the right arm's side left a leg only the right arm reached two slots it could not place in
+                travel += self._twin_travel(later, {b.id: T_item @ invert(b.offsets[b.parts[0]]) for b in later},
+                                            poses)
                 # fits the real base first, then above the table, then the least travel: symmetric variants of
                 # the base fit equally well, and the one that brings each slot to the side its part lies on leaves
                 # each arm the slots it can reach
@@ -320,6 +331,33 @@ class AssemblyRunner:
                     best, best_key = targets, key
         best[base.id] = poses[base.id]
         return best
+
+    def _later_twins(self, comps: list[Body], poses: dict[str, np.ndarray]) -> list[Body]:
+        """Loose one-part bodies of later steps identical to one of this step's movers."""
+        ids = {c.id for c in comps}
+        loose = {b.id: b.parts for b in self.bodies.values() if len(b.parts) == 1 and b.id in poses}
+        classes = identity.identical_classes(loose, self.graph.get("equivalence", []))
+        return [self.bodies[i] for g in classes if ids & set(g) for i in g if i not in ids]
+
+    def _slot_cost(self, here: np.ndarray, slot: np.ndarray, hand_over: float = 1.0) -> float:
+        """Horizontal travel from `here` to `slot`, plus `hand_over` (m) when no arm reaches both."""
+        d = float(np.linalg.norm((np.asarray(slot) - np.asarray(here))[:2]))
+        if self.arm_xy is None:
+            return d
+        near = lambda p: np.linalg.norm(self.arm_xy - np.asarray(p)[:2], axis=1) <= self.reach  # noqa: E731
+        return d + (0.0 if np.any(near(here) & near(slot)) else hand_over)
+
+    def _twin_travel(self, twins: list[Body], slots: dict[str, np.ndarray], poses: dict[str, np.ndarray]) -> float:
+        """The least total `_slot_cost` of `twins` from where they lie to `slots`, matched among themselves."""
+        if not twins:
+            return 0.0
+        from scipy.optimize import linear_sum_assignment
+
+        here = [self._centre(b.parts[0], poses[b.id]) for b in twins]
+        there = [self._centre(b.parts[0], slots[b.id]) for b in twins]
+        cost = np.array([[self._slot_cost(h, t) for t in there] for h in here])
+        rows, cols = linear_sum_assignment(cost)
+        return float(cost[rows, cols].sum())
 
     def _perturbed(self, step: StepSpec, comps: list[Body], base: Body,
                    targets: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
