@@ -90,6 +90,21 @@ class MotionPlannerNode(M2SNode):
                           response_schema="plan_result", callback_group=plans)
         self.json_service("/motion_planner/plan_move", "plan_move_request", self._srv_move, response_schema="plan_result",
                           callback_group=plans)
+        # the first plan imports toppra (and matplotlib with it) and trimesh and builds the arms' collision pieces:
+        # 7 s alone, over 20 s beside a starting cell, so the executive's first move was resent. Done here, behind
+        # the health check (which answers at once) and ahead of the first request (which waits on the lock)
+        threading.Thread(target=self._warm_up, name="planner_warm_up", daemon=True).start()
+
+    def _warm_up(self) -> None:
+        t0 = time.monotonic()
+        with self.lock:
+            empty = PlanningScene({}, arm_states={a: c.home for a, c in self.cell.arms.items()})
+            for arm, cfg in self.cell.arms.items():
+                try:  # a short move in an empty world: every lazy model and import of a real plan
+                    self.planner.plan_move(arm, empty, cfg.home, goal_joints=cfg.home + 0.05)
+                except Exception as e:  # noqa: BLE001 - a warm-up that fails costs only the first plan its time
+                    self.get_logger().warning(f"warm-up plan for {arm} failed: {type(e).__name__}: {e}")
+        self.get_logger().info(f"planner warmed up in {time.monotonic() - t0:.1f} s")
 
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # no lock: a plan under way may take seconds; each trajectory reads the value once, so the change applies
