@@ -403,3 +403,21 @@ def test_identical_legs_leave_each_later_leg_a_slot_an_arm_reaching_it_reaches(t
     assert first[0] == first[1], placed  # one pair of corners: front or back, not one side of the table
     # the later legs each went to the corner on their own side
     assert placed["p3"][0] > 0 > placed["p4"][0], placed
+
+
+def test_the_arm_nearest_to_a_part_and_its_slot_together_is_tried_first(tmp_path):
+    """A leg lying in the middle at the back, both arms reach it; its slot is on the right: the right arm first
+    (the left one would place it at the edge of its reach). Without the arms' bases: the part's side decides."""
+    meshes = _stool()
+    T_lie = make_pose((-0.16, 0.15, 0.02))  # leg 1's centre at (-0.01, 0.30): both arms reach it
+    slot = make_pose((0.3, 0.1, 0.0))  # its centre placed at (0.45, 0.25)
+    bases = {"left_arm": (-0.55, 0.0), "right_arm": (0.55, 0.0)}
+    r = AssemblyRunner(port=FakeCell(meshes), record=RunRecord(tmp_path / "a"), meshes=meshes, graph=GRAPH,
+                       manual_images={}, arms=["left_arm", "right_arm"], arm_bases=bases, reach=0.68)
+    body = r.bodies["p1"]
+    assert r.arm_preference(body, T_lie, slot) == ["right_arm", "left_arm"]
+    assert r.arm_preference(body, T_lie, make_pose((-0.3, 0.1, 0.0)) @ T_lie) == ["left_arm", "right_arm"]
+    plain = AssemblyRunner(port=FakeCell(meshes), record=RunRecord(tmp_path / "b"), meshes=meshes, graph=GRAPH,
+                           manual_images={}, arms=["left_arm", "right_arm"])
+    centre_x = transform_points(T_lie, meshes[1].vertices).mean(0)[0]
+    assert plain.arm_preference(body, T_lie, slot)[0] == ("left_arm" if centre_x < 0 else "right_arm")

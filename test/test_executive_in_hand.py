@@ -88,3 +88,15 @@ def test_a_first_slip_is_never_kept(tmp_path):
     with pytest.raises(StepFailure):
         port.pick("left_arm", Body("p3", [3]))
     assert cell.set_backs == 1 and "p3" not in port.seen_in_hand
+
+
+def test_every_live_parameter_of_the_executive_reaches_the_node():
+    """Each live parameter is applied to the node the port reads it from (one left out crashed a run at its
+    first use)."""
+    pytest.importorskip("rclpy")
+    from m2s_ros.nodes.assembly_executive import PARAMS, AssemblyExecutive
+
+    node = SimpleNamespace()
+    AssemblyExecutive._apply(node, {p.name: p.default for p in PARAMS})
+    missing = [p.name for p in PARAMS if p.live and p.name not in ("job", "run_root") and not hasattr(node, p.name)]
+    assert not missing

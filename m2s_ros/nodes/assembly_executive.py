@@ -854,7 +854,7 @@ class AssemblyExecutive(M2SNode):
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
         for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift",
-                     "above_target_max_turn", "refusal_look_backoff"):
+                     "above_target_max_turn", "refusal_look_backoff", "in_hand_keep_shift"):
             if name in values:
                 setattr(self, name, values[name])
 

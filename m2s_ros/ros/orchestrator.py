@@ -197,6 +197,7 @@ class Orchestrator:
         self._events = open(self.run_dir / "orchestrator.jsonl", "a")
         self._ctx: Context | None = None
         self._probe = None
+        self._health_clients: dict[str, object] = {}  # node name -> its /<name>/health client
         # the graph the long-lived probe sees, for `m2s ... list` (ros2cli's daemon); written while run() supervises
         self._graph_cache = GraphCacheWriter(graph_cache, {f"/{n.name}" for n in self.nodes}) if graph_cache else None
 
@@ -238,15 +239,19 @@ class Orchestrator:
     def is_ready(self, name: str, timeout: float = 1.0) -> bool:
         """True when /<name>/health answers success."""
         node = self._probe_node()
-        client = node.create_client(Trigger, f"/{name}/health")
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                return False
-            future = client.call_async(Trigger.Request())
-            self._exec.spin_until_future_complete(future, timeout_sec=timeout)
-            return bool(future.done() and future.result() is not None and future.result().success)
-        finally:
-            node.destroy_client(client)
+        # one client a node, kept: a restarted node's new server is matched to it as soon as discovery sees it,
+        # where a client made for each ask had to be matched anew every time
+        client = self._health_clients.get(name)
+        if client is None:
+            client = self._health_clients[name] = node.create_client(Trigger, f"/{name}/health")
+        if not client.wait_for_service(timeout_sec=timeout):
+            return False
+        future = client.call_async(Trigger.Request())
+        self._exec.spin_until_future_complete(future, timeout_sec=timeout)
+        if not future.done():
+            client.remove_pending_request(future)  # asked of a dead server, or of one not matched yet
+            return False
+        return bool(future.result() is not None and future.result().success)
 
     def start(self, timeout: float = 90.0) -> None:
         """Start all nodes, then wait until each answers; raise NodeStartError with the log tail otherwise, and
@@ -377,6 +382,7 @@ class Orchestrator:
             self._probe.destroy_node()
             rclpy.shutdown(context=self._ctx)
             self._probe = None
+            self._health_clients.clear()
         self._events.close() if not self._events.closed else None
 
     def node(self, name: str) -> ManagedNode:

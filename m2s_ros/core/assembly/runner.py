@@ -149,8 +149,9 @@ class AssemblyRunner:
         self.table_xy = None if table_size is None else np.asarray(table_size, float)[:2]
         # x, y of each arm's base and the horizontal reach (the layout's): a slot no arm that reaches the part's
         # place reaches costs a hand-over when identical parts are given their slots; None: travel only
-        self.arm_xy = None if not arm_bases or reach is None else np.array([np.asarray(b, float)[:2]
-                                                                            for b in arm_bases.values()])
+        self.arm_base_xy = {} if not arm_bases or reach is None else {a: np.asarray(b, float)[:2]
+                                                                       for a, b in arm_bases.items()}
+        self.arm_xy = np.array(list(self.arm_base_xy.values())) if self.arm_base_xy else None
         self.reach = float(reach or 0.0)
         self.steps = [StepSpec(i + 1, int(s["id"]), [sorted(int(p) for p in c) for c in s["children"]])
                       for i, s in enumerate(graph["steps"])]
@@ -241,11 +242,19 @@ class AssemblyRunner:
     def body_size(self, body: Body) -> float:
         return float(sum(self.meshes[p].area for p in body.parts))
 
-    def arm_preference(self, body: Body, body_pose: np.ndarray) -> list[str]:
-        """Arms in the order to try: the one on the part's side of the table first."""
+    def arm_preference(self, body: Body, body_pose: np.ndarray, target: np.ndarray | None = None) -> list[str]:
+        """Arms in the order to try: with the arms' bases known, the nearest to the part and its target together
+        (layout 100: a leg both arms reached went to a slot at the left arm's 0.69 m reach, and was pressed in
+        30 deg askew); else the one on the part's side of the table first."""
         if len(self.arms) == 1:
             return list(self.arms)
-        centre = transform_points(body_pose, np.concatenate([self.meshes[p].vertices for p in body.parts])).mean(0)
+        verts = np.concatenate([self.meshes[p].vertices for p in body.parts])
+        centre = transform_points(body_pose, verts).mean(0)
+        if target is not None and all(a in self.arm_base_xy for a in self.arms):
+            slot = transform_points(target @ invert(body_pose), centre[None])[0]  # the part's centre, placed
+            far = {a: float(np.linalg.norm(centre[:2] - b) + np.linalg.norm(slot[:2] - b))
+                   for a, b in self.arm_base_xy.items()}
+            return sorted(self.arms, key=lambda a: far[a])
         left = [a for a in self.arms if a.startswith("left")]
         right = [a for a in self.arms if a.startswith("right")]
         first, second = (left, right) if centre[0] < 0 else (right, left)
@@ -761,7 +770,7 @@ class AssemblyRunner:
     def _plan_transfer(self, k: int, total: int, c: Body, base: Body, target: np.ndarray,
                        poses: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
         """(arm, target variant) for moving `c` from where it lies to `target` (any symmetric variant of it)."""
-        arms = self.arm_preference(c, poses[c.id])
+        arms = self.arm_preference(c, poses[c.id], target)
         # any symmetric equivalent of the target is the same result; the arm may take the one it can reach
         variants = [target @ S for S in self.symmetries(c)]
         # a port that can plan ahead picks the arm whose pick *and* place are feasible (grasps fix the hold)
