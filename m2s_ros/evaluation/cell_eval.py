@@ -63,7 +63,7 @@ def _set_param(cell: Any, node: str, name: str, value: str) -> None:
 
 
 def run(items: list[str], sources: list[str], trials: int, perception: str, domain_id: int,
-        quiet: bool = False) -> dict[str, Any]:
+        quiet: bool = False, first_layout: int = 100) -> dict[str, Any]:
     from m2s_ros.ros.testing import running_cell
 
     say = (lambda *_a: None) if quiet else (lambda m: print(m, flush=True))
@@ -91,7 +91,7 @@ def run(items: list[str], sources: list[str], trials: int, perception: str, doma
                 rates = []
                 for trial in range(trials):
                     name = f"eval_{source}_{item}_{trial}"
-                    job = _job_file(work, name, ITEMS[item], pose_source, perception, seed=100 + trial)
+                    job = _job_file(work, name, ITEMS[item], pose_source, perception, seed=first_layout + trial)
                     _set_param(cell, "assembly_executive", "job", str(job))
                     t0 = time.monotonic()
                     ok, msg = cell.call_trigger("/assemble", timeout=1200.0)
@@ -106,7 +106,8 @@ def run(items: list[str], sources: list[str], trials: int, perception: str, doma
                     if why:
                         kind = failure_kind(str(why))
                         reasons[kind] = reasons.get(kind, 0) + 1
-                    say(f"  {source:>12} {item:>6} trial {trial + 1}/{trials}: {res.get('steps_done')}/"
+                    say(f"  {source:>12} {item:>6} trial {trial + 1}/{trials} (layout {first_layout + trial}): "
+                        f"{res.get('steps_done')}/"
                         f"{res.get('steps_total')} steps in {time.monotonic() - t0:.0f} s "
                         f"{'' if ok else '(' + str(res.get('failed') or res.get('error')) + ')'}")
                 per_item[item] = round(sum(rates) / len(rates), 3)
@@ -119,7 +120,8 @@ def run(items: list[str], sources: list[str], trials: int, perception: str, doma
     # every job here keeps the default capture range of the world's insertion check
     capture = {"position_mm": round(1e3 * DEFAULT_CAPTURE_POSITION, 2),
                "angle_deg": round(math.degrees(DEFAULT_CAPTURE_ANGLE), 2)}
-    return {"rows": rows, "trials": trials, "perception": perception, "capture": capture}
+    return {"rows": rows, "trials": trials, "layouts": [first_layout, first_layout + trials - 1],
+            "perception": perception, "capture": capture}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--poses", default=",".join(POSE_SOURCES), help=f"subset of {','.join(POSE_SOURCES)}")
     p.add_argument("--perception", choices=["registration", "oracle"], default="registration")
     p.add_argument("--domain-id", type=int, default=61)
+    p.add_argument("--first-layout", type=int, default=100,
+                   help="layout seed of the first trial (trial k uses first + k): seeds nobody tuned on")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     items = [i for i in a.items.split(",") if i]
@@ -137,9 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         bad = [n for n in name if n not in table]
         if bad:
             p.error(f"unknown {bad}; choose from {list(table)}")
-    result = run(items, sources, a.trials, a.perception, a.domain_id, quiet=a.json)
+    result = run(items, sources, a.trials, a.perception, a.domain_id, quiet=a.json, first_layout=a.first_layout)
     cap = result["capture"]
-    print(f"\nAverage completion rate over {a.trials} trial(s) per item (perception: {a.perception}; a step counts "
+    print(f"\nAverage completion rate over {a.trials} trial(s) per item (layouts {a.first_layout}-"
+          f"{a.first_layout + a.trials - 1}; perception: {a.perception}; a step counts "
           f"when the world fastened its parts at a design pose, capture range {cap['position_mm']:g} mm / "
           f"{cap['angle_deg']:g} deg)")
     print(f"{'poses':>14} " + " ".join(f"{i:>7}" for i in items) + "     ACR  as designed  minutes  failures by kind")
