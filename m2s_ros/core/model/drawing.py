@@ -54,6 +54,7 @@ ORIENT_PX = 3.0      # px a unit of doubled-angle orientation difference counts 
 REFINE_GATES = (8.0, 6.0, 4.0, 3.0, 3.0, 2.0, 2.0, 2.0)  # px: correspondence gates of the joint refinement
 FINE_GATES = (4.0, 3.0, 2.0, 2.0, 1.5, 1.5)  # px: the last refinement's gates, on the drawing at full size
 FREE_MARGIN = 0.02   # F-measure a refinement with each part turned alone must gain over parts turned together
+JUMP_MARGIN = 0.02   # F-measure below the best refined arrangement at which another is not tried further
 
 
 def axis_turns() -> np.ndarray:
@@ -478,13 +479,22 @@ class DrawingPoseEstimator:
             arrangements += self._solve(drawing, comps)
         best = None
         arrangements.sort(key=lambda x: -x["score"])
+        refined = []
         for sol in arrangements[:2]:
-            for c, rots in zip(comps, sol["rotations"]):
+            rotations = sol["rotations"]
+            for c, rots in zip(comps, rotations):
                 c.rotations = rots
             sol = self._refine(drawing, comps, sol)
             if sol["score"] < 0.97:
                 sol = self._reseat(drawing, comps, sol)
-            sol = self._swap_alike(drawing, comps, sol)
+            refined.append((self._swap_alike(drawing, comps, sol), rotations))
+        top = max((r[0]["score"] for r in refined), default=0.0)
+        for sol, rotations in refined:
+            # the jumps between minima (half the CPU of a step) only for an arrangement that may still win
+            if sol["score"] < top - JUMP_MARGIN:
+                continue
+            for c, rots in zip(comps, rotations):
+                c.rotations = rots
             sol = self._rescaled(drawing, comps, sol)
             sol = self._thickness_moves(drawing, comps, sol)
             sol = self._complete(drawing, comps, sol)
