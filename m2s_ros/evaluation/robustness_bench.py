@@ -14,7 +14,8 @@ trajectories on the arms' joint_trajectory topics, and counts:
 
 `--faults NODES` also runs a `--job` assembly (stool_gt) per node and point (before the first motion, mid-step,
 between steps), kills the node with SIGKILL there and reports {node, at, restarted_s, resumed, steps_done,
-steps_total} per fault under `faults`.
+steps_total} per fault under `faults`. `--restarts N` kills each of `--nodes` in an idle cell, N rounds, and reports
+{node, respawned_s, back_s} under `restarts` (back: its health answers the orchestrator again).
 
 JSON keys: inputs, crashes, hangs, unclear, outside_reads, outside_writes, accepted, faults, seconds, per_service,
 samples. The corpus itself (`corpus()`) is ROS-free.
@@ -535,6 +536,38 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
     return out
 
 
+def run_restarts(nodes: list[str], domain_id: int, rounds: int = 1, apart_s: float = 3.0) -> list[dict[str, Any]]:
+    """kill -9 each node of an idle cell in turn: {node, respawned_s, back_s} (back: its health answers the
+    orchestrator's probe again), `apart_s` between kills."""
+    import signal
+
+    from m2s_ros.ros.testing import running_cell
+
+    out = []
+    stage = REPO_ROOT / "runs" / "robustness" / time.strftime("restarts-%Y%m%d-%H%M%S")
+    with running_cell(nodes=nodes, domain_id=domain_id, run_dir=stage / "cell", backoff_s=0.5,
+                      restart_window_s=60.0, max_restarts=3 * rounds + 1) as cell:
+        orch = cell.orchestrator
+        time.sleep(apart_s)
+        for _ in range(rounds):
+            for name in nodes:
+                node = orch.node(name)
+                old, t0, respawned = node.pid, time.monotonic(), None
+                os.kill(old, signal.SIGKILL)
+                while time.monotonic() - t0 < 60:
+                    if node.pid != old and respawned is None:
+                        respawned = time.monotonic() - t0
+                    if node.pid != old and node.alive() and orch.is_ready(name, 1.0):
+                        break
+                    time.sleep(0.1)
+                rec = {"node": name, "respawned_s": round(respawned or -1.0, 2),
+                       "back_s": round(time.monotonic() - t0, 2)}
+                log.info("restart %s", rec)
+                out.append(rec)
+                time.sleep(apart_s)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="m2s-bench robustness", description=__doc__.split("\n\n")[0])
     ap.add_argument("--domain-id", type=int, default=58, help="ROS domain for the benchmark cell")
@@ -549,6 +582,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", default=",".join(FAULT_POINTS), help=f"fault points: {','.join(FAULT_POINTS)}")
     ap.add_argument("--job", default="config/jobs/stool_gt.yaml")
     ap.add_argument("--no-inputs", action="store_true", help="only the faults (skip the bad-input corpus)")
+    ap.add_argument("--restarts", type=int, default=0, metavar="ROUNDS",
+                    help="kill -9 each of --nodes in an idle cell, ROUNDS times, and time it back in service")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -571,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.faults:
             kill = ASSEMBLY_NODES if a.faults == "all" else [n.strip() for n in a.faults.split(",") if n.strip()]
             r["faults"] = run_faults(a.domain_id + 1, a.job, kill, [x for x in a.points.split(",") if x])
+        if a.restarts:
+            r["restarts"] = run_restarts(nodes, a.domain_id + 2, a.restarts)
     if not a.json:
         for k in ("inputs", "crashes", "hangs", "unclear", "outside_reads", "outside_writes", "accepted",
                   "trajectory_moved", "seconds"):
@@ -578,6 +615,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{k:<18} {r[k]}")
         for s, c in r.get("per_service", {}).items():
             print(f"  {s:<32} {c}")
+        for x in r.get("restarts", []):
+            print(f"  restart {x['node']:<22} respawned {x['respawned_s']:5.2f} s, back {x['back_s']:5.2f} s")
     print(json.dumps({"bench": "robustness", **r}) if a.json else "")
     return 0
 
