@@ -145,7 +145,9 @@ def test_world_fastens_at_the_design_pose_or_refuses_off_target(world, design, s
     # the parts of the design stay joined to where they belong; a swap of identical legs is accepted
     w.spawn_part("p2", meshes["p2"], F @ make_pose(stool.meshes[4].centroid - stool.meshes[2].centroid))
     j2 = w.fasten("p2", "p0")
-    assert j2.ok and j2.position_error < 3e-3 and j2.slots["p2"] != j.slots["p1"]  # the seat settled a little
+    # the seat settled a little; slots are named in the item frame each judgement anchors, and the square seat's
+    # variants tie exactly, so compare p1's and p2's slots within the one judgement
+    assert j2.ok and j2.position_error < 3e-3 and j2.slots["p2"] != j2.slots["p1"]
 
 
 def test_world_without_design_fastens_where_the_part_is(world):
