@@ -127,9 +127,8 @@ def _truth(est, step, drawing):
     return comps, R, t, step["cam"].scale * drawing.size / step["image"].shape[0]
 
 
-def test_a_leg_the_drawing_hides_goes_where_the_seat_symmetry_puts_a_copy() -> None:
-    """Step 2: the seat with two legs, and two more legs, one of them hidden behind the seat in this view. Put the
-    hidden leg inside a leg already there (the drawing does not change): it is completed at a free corner."""
+def _hidden_leg_step() -> tuple:
+    """Step 2: the seat with two legs, and two more legs, one of them hidden behind the seat in this view."""
     item = demo_stool()
     comps_parts = item.tree_steps()[1]
     parts = sorted(p for c in comps_parts for p in c)
@@ -142,19 +141,42 @@ def test_a_leg_the_drawing_hides_goes_where_the_seat_symmetry_puts_a_copy() -> N
     est = DrawingPoseEstimator()
     drawing = Drawing.from_image(step["image"])
     comps, R, t, s = _truth(est, step, drawing)
-    f1, conf = est.score(drawing, comps, R, t, s)
-    # the base's leg nearest to component 2, in the camera frame: component 2 is moved onto it
+    # the base's legs in the camera frame
     base_legs = [transform_points(np.r_[np.c_[R[0], t[0]], [[0, 0, 0, 1]]], p.vertices).mean(0)
                  for p in comps[0].parts if len(p.vertices) and p.area < 0.5 * comps[0].area]
-    centre = lambda k, R_, t_: R_[k] @ comps[k].mesh.vertices.mean(0) + t_[k]  # noqa: E731
+    return est, drawing, comps, R, t, s, base_legs
+
+
+def _centre(comps, k, R, t) -> np.ndarray:
+    return R[k] @ comps[k].mesh.vertices.mean(0) + t[k]
+
+
+def test_a_leg_the_drawing_hides_goes_where_the_seat_symmetry_puts_a_copy() -> None:
+    """Put the hidden leg inside a leg already there (the drawing does not change): it is completed at a free
+    corner, and keeps its completion's confidence when re-scored (the drawing shows none of it)."""
+    est, drawing, comps, R, t, s, base_legs = _hidden_leg_step()
+    f1, conf = est.score(drawing, comps, R, t, s)
     wrong_t = t.copy()
-    wrong_t[2] += base_legs[0] - centre(2, R, t)
+    wrong_t[2] += base_legs[0] - _centre(comps, 2, R, t)
     sol = {"R": R.copy(), "t": wrong_t, "s": s, "score": f1, "conf": conf}
     done = est._complete(drawing, comps, sol)
-    free = [centre(1, R, t), centre(2, R, t)]  # where the two new legs belong (either may take either corner)
-    got = centre(2, done["R"], done["t"])
+    free = [_centre(comps, 1, R, t), _centre(comps, 2, R, t)]  # where the two new legs belong (either takes either)
+    got = _centre(comps, 2, done["R"], done["t"])
     assert min(np.linalg.norm(got - f) for f in free) < 0.002
-    assert done["conf"][2] > 0.9
+    assert done["conf"][2] > 0.9 and done["completed"] == {2: pytest.approx(done["score"])}
+    _, again = est.score(drawing, comps, done["R"], done["t"], s)
+    assert est._completed_conf(done, again)[2] == pytest.approx(done["conf"][2])
+
+
+def test_a_leg_in_front_of_a_leg_only_doubles_its_lines() -> None:
+    """A leg at its own corner draws lines of its own; one just in front of a base leg (along the viewing axis, so
+    in the same place in the image) draws only that leg's lines again, and one hidden behind the seat none."""
+    est, drawing, comps, R, t, s, base_legs = _hidden_leg_step()
+    assert est._doubled(comps, R, t, s, drawing.size, 1) < 0.5
+    front = min(base_legs, key=lambda c: c[2])  # the base leg nearest the camera (camera z is depth)
+    moved = t.copy()
+    moved[2] += front - _centre(comps, 2, R, t) - np.array([0.0, 0.0, 0.045])  # a leg's width (36 mm) and more
+    assert est._doubled(comps, R, moved, s, drawing.size, 2) > 0.7  # 0.78: its near face adds a line or two
 
 
 def test_the_joint_refinement_keeps_square_parts_square(step1) -> None:

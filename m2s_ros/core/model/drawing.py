@@ -55,6 +55,8 @@ REFINE_GATES = (8.0, 6.0, 4.0, 3.0, 3.0, 2.0, 2.0, 2.0)  # px: correspondence ga
 FINE_GATES = (4.0, 3.0, 2.0, 2.0, 1.5, 1.5)  # px: the last refinement's gates, on the drawing at full size
 FREE_MARGIN = 0.02   # F-measure a refinement with each part turned alone must gain over parts turned together
 JUMP_MARGIN = 0.02   # F-measure below the best refined arrangement at which another is not tried further
+DOUBLED = 0.5        # share of a component's own lines on another's at which it only doubles them
+DOUBLED_LOSS = 0.01  # F-measure a doubling component's completion may cost (its lines were the other's anyway)
 
 
 def axis_turns() -> np.ndarray:
@@ -886,11 +888,15 @@ class DrawingPoseEstimator:
     # -- parts the drawing hides: completed by symmetry
     def _complete(self, drawing: Drawing, comps: list[Component], sol: dict, threshold: float = 0.9,
                   max_pen: float = 0.002) -> dict:
-        """A component that the drawing does not support, sits inside another or touches none, is placed where a
-        copy of it already stands, turned by a symmetry of the base's largest part (a stool's fourth leg, hidden behind the
-        seat, goes to the seat's fourth corner). Candidates that pass through another component are refused; the
-        best-scoring one wins. Such a part's confidence is the arrangement's F-measure: the drawing does not show
-        it, it only does not contradict it."""
+        """A component that the drawing does not support, sits inside another, touches none or only doubles
+        another's lines, is placed where a copy of it already stands, turned by a symmetry of the base's largest part
+        (a stool's fourth leg, hidden behind the seat, goes to the seat's fourth corner). Candidates that pass
+        through another component, or double another's lines, are refused; the best-scoring one wins. Such a part's
+        confidence is the arrangement's F-measure: the drawing does not show it, it only does not contradict it.
+
+        Doubling: with a square seat turned a quarter (the drawing cannot tell which of the visible legs are the
+        base's), the hidden leg's copy settles beside a base leg, on that leg's lines, and scores as well as at the
+        free corner; there is no interpenetration to refuse it."""
         from m2s_ros.core.assembly.symmetry import mesh_symmetries
         from m2s_ros.core.planning.collision import convex_from_points
 
@@ -909,12 +915,13 @@ class DrawingPoseEstimator:
         largest = max(comps[base].parts, key=lambda m: m.area)
         syms = [_pose(R[base], t[base]) @ S @ invert(_pose(R[base], t[base])) for S in mesh_symmetries([largest])]
         score, conf = float(sol["score"]), np.asarray(sol["conf"], float).copy()
-        changed = False
+        completed = dict(sol.get("completed", {}))
         for k in np.argsort(conf):
             if k == base or len(comps[k].parts) != 1:
                 continue
             inside = pen(k, T[k]) > max_pen
-            if conf[k] >= threshold and not inside:
+            doubled = not inside and self._doubled(comps, R, t, s, drawing.size, k) > DOUBLED
+            if conf[k] >= threshold and not inside and not doubled:
                 continue
             mk = comps[k].parts[0]
             # where copies of this part stand now, as poses of k's canonical frame in the camera
@@ -931,19 +938,47 @@ class DrawingPoseEstimator:
                         continue
                     R2, t2 = R.copy(), t.copy()
                     R2[k], t2[k] = Tk[:3, :3], Tk[:3, 3]
+                    if doubled and self._doubled(comps, R2, t2, s, drawing.size, k) > DOUBLED:
+                        continue
                     f1, c2 = self.score(drawing, comps, R2, t2, s)
                     if best is None or f1 > best[0]:
                         best = (f1, R2, t2, c2)
-            if best is None or (not inside and best[0] <= score):
+            if best is None or (not inside and best[0] <= score
+                                and not (doubled and best[0] >= score - DOUBLED_LOSS)):
                 continue
             score, R, t, conf = best[0], best[1], best[2], best[3].copy()
             conf[k] = score
             T[k] = _pose(R[k], t[k])
-            changed = True
+            completed[int(k)] = score
             log.debug("component %d completed by symmetry (F1 %.3f)", k, score)
-        if not changed:
+        if completed == sol.get("completed", {}):
             return sol
-        return {**sol, "R": R, "t": t, "score": score, "conf": conf}
+        return {**sol, "R": R, "t": t, "score": score, "conf": conf, "completed": completed}
+
+    @staticmethod
+    def _completed_conf(sol: dict, conf: np.ndarray) -> np.ndarray:
+        """A re-scored arrangement's confidences, with each part completed by symmetry kept at its completion's
+        F-measure (the drawing shows none of it: its own precision is 0 and would restart the search)."""
+        conf = np.asarray(conf, float).copy()
+        for k, v in sol.get("completed", {}).items():
+            conf[k] = max(conf[k], v)
+        return conf
+
+    def _doubled(self, comps: list[Component], R: np.ndarray, t: np.ndarray, s: float, S: int, k: int,
+                 gate: float = 2.0) -> float:
+        """The share of component k's visible lines within `gate` px of the lines the others draw without it:
+        near 1 where k only doubles lines that another component draws already (0 for a hidden one)."""
+        buf, edge = self._render(comps, R, t, s, S)
+        keep = [j for j in range(len(comps)) if j != k]
+        _, rest = self._render([comps[j] for j in keep], R[keep], t[keep], s, S)
+        v, u = np.nonzero(edge & (buf.part == k))
+        if len(u) == 0:
+            return 0.0
+        rv, ru = np.nonzero(rest)
+        if len(ru) == 0:
+            return 0.0
+        d, _ = cKDTree(np.stack([ru, rv], 1)).query(np.stack([u, v], 1), distance_upper_bound=gate + 1e-6)
+        return float(np.mean(d <= gate))
 
     def _symmetrize(self, drawing: Drawing, comps: list[Component], sol: dict, near: float = 0.015,
                     max_cost: float = 0.1) -> dict:
@@ -1021,7 +1056,7 @@ class DrawingPoseEstimator:
             return sol
         log.debug("symmetrized %s: chamfer %.3f -> %.3f px", sorted(new_c), before, after)
         f1, conf = self.score(drawing, comps, R, t2, s)
-        return {**sol, "t": t2, "score": f1, "conf": conf}
+        return {**sol, "t": t2, "score": f1, "conf": self._completed_conf(sol, conf)}
 
     @staticmethod
     def _blind_direction(comp: Component, R: np.ndarray, elongation: float = 3.0) -> np.ndarray | None:
@@ -1056,7 +1091,17 @@ class DrawingPoseEstimator:
         log.debug("fine refinement at %d px: chamfer %.3f -> %.3f", fine.size, before, cand["cost"])
         if cand["cost"] >= before - 1e-3:
             return sol
-        return {**sol, "R": cand["R"], "t": cand["t"], "s": cand["s"] / k}
+        R, t = cand["R"].copy(), cand["t"].copy()
+        if sol.get("completed"):
+            # a completed part has no lines to follow: it keeps its place on the base, wherever the base went
+            base = int(np.argmax([c.area for c in comps]))
+            move = _pose(R[base], t[base]) @ invert(_pose(sol["R"][base], sol["t"][base]))
+            for j in sol["completed"]:
+                Tj = move @ _pose(sol["R"][j], sol["t"][j])
+                if any(np.linalg.norm(t[i] - Tj[:3, 3]) < 0.02 for i in range(len(comps)) if i != j):
+                    continue  # swapped with a twin by the fine stage: the twin holds that place now
+                R[j], t[j] = Tj[:3, :3], Tj[:3, 3]
+        return {**sol, "R": R, "t": t, "s": cand["s"] / k}
 
     def _thickness_moves(self, drawing: Drawing, comps: list[Component], sol: dict, thin: float = 0.25) -> dict:
         """Each board moved by its thickness across its faces, both ways, and refined: its two parallel faces draw
