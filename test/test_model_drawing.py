@@ -169,14 +169,15 @@ def test_a_leg_the_drawing_hides_goes_where_the_seat_symmetry_puts_a_copy() -> N
 
 
 def test_a_leg_in_front_of_a_leg_only_doubles_its_lines() -> None:
-    """A leg at its own corner draws lines of its own; one just in front of a base leg (along the viewing axis, so
-    in the same place in the image) draws only that leg's lines again, and one hidden behind the seat none."""
+    """A leg at its own corner adds lines of its own to the render; one just in front of a base leg (along the
+    viewing axis, so in the same place in the image) draws that leg's lines again and adds nothing, and one hidden
+    behind the seat shows nothing: the drawing hides it, it does not double anything."""
     est, drawing, comps, R, t, s, base_legs = _hidden_leg_step()
-    assert est._doubled(comps, R, t, s, drawing.size, 1) < 0.5
+    assert not est._doubles(drawing, comps, R, t, s, 1) and not est._doubles(drawing, comps, R, t, s, 2)
     front = min(base_legs, key=lambda c: c[2])  # the base leg nearest the camera (camera z is depth)
     moved = t.copy()
     moved[2] += front - _centre(comps, 2, R, t) - np.array([0.0, 0.0, 0.045])  # a leg's width (36 mm) and more
-    assert est._doubled(comps, R, moved, s, drawing.size, 2) > 0.7  # 0.78: its near face adds a line or two
+    assert est._doubles(drawing, comps, R, moved, s, 2)
 
 
 def test_the_joint_refinement_keeps_square_parts_square(step1) -> None:

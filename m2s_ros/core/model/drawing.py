@@ -55,7 +55,7 @@ REFINE_GATES = (8.0, 6.0, 4.0, 3.0, 3.0, 2.0, 2.0, 2.0)  # px: correspondence ga
 FINE_GATES = (4.0, 3.0, 2.0, 2.0, 1.5, 1.5)  # px: the last refinement's gates, on the drawing at full size
 FREE_MARGIN = 0.02   # F-measure a refinement with each part turned alone must gain over parts turned together
 JUMP_MARGIN = 0.02   # F-measure below the best refined arrangement at which another is not tried further
-DOUBLED = 0.5        # share of a component's own lines on another's at which it only doubles them
+DOUBLED_GAIN = 0.005  # F-measure a shown component must add to the render not to be taken for doubling another
 DOUBLED_LOSS = 0.01  # F-measure a doubling component's completion may cost (its lines were the other's anyway)
 
 
@@ -920,7 +920,7 @@ class DrawingPoseEstimator:
             if k == base or len(comps[k].parts) != 1:
                 continue
             inside = pen(k, T[k]) > max_pen
-            doubled = not inside and self._doubled(comps, R, t, s, drawing.size, k) > DOUBLED
+            doubled = not inside and self._doubles(drawing, comps, R, t, s, k)
             if conf[k] >= threshold and not inside and not doubled:
                 continue
             mk = comps[k].parts[0]
@@ -938,7 +938,7 @@ class DrawingPoseEstimator:
                         continue
                     R2, t2 = R.copy(), t.copy()
                     R2[k], t2[k] = Tk[:3, :3], Tk[:3, 3]
-                    if doubled and self._doubled(comps, R2, t2, s, drawing.size, k) > DOUBLED:
+                    if doubled and self._doubles(drawing, comps, R2, t2, s, k):
                         continue
                     f1, c2 = self.score(drawing, comps, R2, t2, s)
                     if best is None or f1 > best[0]:
@@ -964,21 +964,17 @@ class DrawingPoseEstimator:
             conf[k] = max(conf[k], v)
         return conf
 
-    def _doubled(self, comps: list[Component], R: np.ndarray, t: np.ndarray, s: float, S: int, k: int,
-                 gate: float = 2.0) -> float:
-        """The share of component k's visible lines within `gate` px of the lines the others draw without it:
-        near 1 where k only doubles lines that another component draws already (0 for a hidden one)."""
-        buf, edge = self._render(comps, R, t, s, S)
+    def _doubles(self, drawing: Drawing, comps: list[Component], R: np.ndarray, t: np.ndarray, s: float,
+                 k: int) -> bool:
+        """Does component k show in the render yet add nothing to its F-measure (its lines drawn by another
+        already)? A hidden part shows nothing and is not doubling: the drawing hides it."""
+        buf, edge = self._render(comps, R, t, s, drawing.size)
+        if not np.any(edge & (buf.part == k)):
+            return False
         keep = [j for j in range(len(comps)) if j != k]
-        _, rest = self._render([comps[j] for j in keep], R[keep], t[keep], s, S)
-        v, u = np.nonzero(edge & (buf.part == k))
-        if len(u) == 0:
-            return 0.0
-        rv, ru = np.nonzero(rest)
-        if len(ru) == 0:
-            return 0.0
-        d, _ = cKDTree(np.stack([ru, rv], 1)).query(np.stack([u, v], 1), distance_upper_bound=gate + 1e-6)
-        return float(np.mean(d <= gate))
+        f_all, _ = self.score(drawing, comps, R, t, s)
+        f_without, _ = self.score(drawing, [comps[j] for j in keep], R[keep], t[keep], s)
+        return f_all - f_without < DOUBLED_GAIN
 
     def _symmetrize(self, drawing: Drawing, comps: list[Component], sol: dict, near: float = 0.015,
                     max_cost: float = 0.1) -> dict:
@@ -1093,10 +1089,14 @@ class DrawingPoseEstimator:
             return sol
         R, t = cand["R"].copy(), cand["t"].copy()
         if sol.get("completed"):
-            # a completed part has no lines to follow: it keeps its place on the base, wherever the base went
+            # a completed part the drawing hides has no lines to follow: it keeps its place on the base, wherever
+            # the base went (one that shows was refined on its lines like the others)
             base = int(np.argmax([c.area for c in comps]))
             move = _pose(R[base], t[base]) @ invert(_pose(sol["R"][base], sol["t"][base]))
+            buf, edge = self._render(comps, R, t, cand["s"] / k, drawing.size)
             for j in sol["completed"]:
+                if np.any(edge & (buf.part == j)):
+                    continue
                 Tj = move @ _pose(sol["R"][j], sol["t"][j])
                 if any(np.linalg.norm(t[i] - Tj[:3, 3]) < 0.02 for i in range(len(comps)) if i != j):
                     continue  # swapped with a twin by the fine stage: the twin holds that place now
