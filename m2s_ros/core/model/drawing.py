@@ -916,11 +916,14 @@ class DrawingPoseEstimator:
         syms = [_pose(R[base], t[base]) @ S @ invert(_pose(R[base], t[base])) for S in mesh_symmetries([largest])]
         score, conf = float(sol["score"]), np.asarray(sol["conf"], float).copy()
         completed = dict(sol.get("completed", {}))
+        f_now: float | None = None
         for k in np.argsort(conf):
             if k == base or len(comps[k].parts) != 1:
                 continue
             inside = pen(k, T[k]) > max_pen
-            doubled = not inside and self._doubles(drawing, comps, R, t, s, k)
+            if not inside and f_now is None:  # the arrangement's F-measure, once until a completion changes it
+                f_now = self.score(drawing, comps, R, t, s)[0]
+            doubled = not inside and self._doubles(drawing, comps, R, t, s, k, f_now)
             if conf[k] >= threshold and not inside and not doubled:
                 continue
             mk = comps[k].parts[0]
@@ -938,9 +941,9 @@ class DrawingPoseEstimator:
                         continue
                     R2, t2 = R.copy(), t.copy()
                     R2[k], t2[k] = Tk[:3, :3], Tk[:3, 3]
-                    if doubled and self._doubles(drawing, comps, R2, t2, s, k):
-                        continue
                     f1, c2 = self.score(drawing, comps, R2, t2, s)
+                    if doubled and self._doubles(drawing, comps, R2, t2, s, k, f1):
+                        continue
                     if best is None or f1 > best[0]:
                         best = (f1, R2, t2, c2)
             if best is None or (not inside and best[0] <= score
@@ -949,6 +952,7 @@ class DrawingPoseEstimator:
             score, R, t, conf = best[0], best[1], best[2], best[3].copy()
             conf[k] = score
             T[k] = _pose(R[k], t[k])
+            f_now = None
             completed[int(k)] = score
             log.debug("component %d completed by symmetry (F1 %.3f)", k, score)
         if completed == sol.get("completed", {}):
@@ -965,14 +969,16 @@ class DrawingPoseEstimator:
         return conf
 
     def _doubles(self, drawing: Drawing, comps: list[Component], R: np.ndarray, t: np.ndarray, s: float,
-                 k: int) -> bool:
+                 k: int, f_all: float | None = None) -> bool:
         """Does component k show in the render yet add nothing to its F-measure (its lines drawn by another
-        already)? A hidden part shows nothing and is not doubling: the drawing hides it."""
+        already)? A hidden part shows nothing and is not doubling: the drawing hides it. `f_all`: the
+        arrangement's F-measure, where the caller has it."""
         buf, edge = self._render(comps, R, t, s, drawing.size)
         if not np.any(edge & (buf.part == k)):
             return False
         keep = [j for j in range(len(comps)) if j != k]
-        f_all, _ = self.score(drawing, comps, R, t, s)
+        if f_all is None:
+            f_all = self.score(drawing, comps, R, t, s)[0]
         f_without, _ = self.score(drawing, [comps[j] for j in keep], R[keep], t[keep], s)
         return f_all - f_without < DOUBLED_GAIN
 
