@@ -48,6 +48,20 @@ def test_box_symmetries(dims, expected):
         assert d.max() < 1e-6  # exact: vertices land on vertices
 
 
+@pytest.mark.parametrize("seed", [48, 56, 100, 109])
+def test_a_square_stick_has_only_its_eight_symmetries_whatever_the_sampling(seed):
+    # these sampling seeds let a flip about an axis 30 deg off the stick's faces through (it turns the stick
+    # 60 deg, yet moves its samples only a few mm): the job of layout 100 pressed a leg in 31 deg askew with it
+    mesh = trimesh.creation.box((0.035, 0.035, 0.428))
+    mesh.apply_translation((0.1275, 0.1275, 0.214))
+    syms = mesh_symmetries([mesh], seed=seed)
+    assert len(syms) == 8
+    for S in syms:
+        moved = transform_points(S, mesh.vertices)
+        d = np.min(np.linalg.norm(moved[:, None] - mesh.vertices[None], axis=2), axis=1)
+        assert d.max() < 1e-6
+
+
 def test_asymmetric_body_has_only_identity():
     a = trimesh.creation.box((0.3, 0.2, 0.1))
     b = trimesh.creation.box((0.05, 0.05, 0.2))

@@ -45,11 +45,13 @@ def shape_symmetries(vertices: np.ndarray, samples: np.ndarray | None = None, to
     V = np.asarray(vertices, float)
     cloud = V if samples is None else np.vstack([np.asarray(samples, float), V])
     frames = [pca_canonical_frame(cloud)]
+    box = None
     try:
         import trimesh
 
         to_origin, _ = trimesh.bounds.oriented_bounds(V)
-        frames.append(invert(np.asarray(to_origin, float)))
+        box = invert(np.asarray(to_origin, float))
+        frames.append(box)
     except Exception as e:  # noqa: BLE001 - a degenerate hull: the PCA frame alone
         log.debug("oriented bounds failed: %s", e)
     found: list[np.ndarray] = [np.eye(4)]
@@ -65,9 +67,20 @@ def shape_symmetries(vertices: np.ndarray, samples: np.ndarray | None = None, to
             if np.quantile(tree.query(transform_points(S, cloud))[0], 0.98) > limit:
                 continue
             S = refine_symmetry(S, V)
+            if box is not None and not _box_aligned(S, box):
+                continue
             if not any(np.allclose(S, F, atol=1e-4 * max(1.0, extent)) for F in found):
                 found.append(S)
     return found
+
+
+def _box_aligned(S: np.ndarray, box: np.ndarray, max_deg: float = 3.0) -> bool:
+    """Does S turn the shape's minimum-volume box onto itself (in the box frame, within `max_deg` of an axis
+    permutation)? A square stick's PCA axes may lie at any angle in its cross-section: a flip about one 30 deg off
+    its faces turns it 60 deg, yet moves its surface samples only a few mm, within the sampling floor of a 0.43 m
+    leg. Layout seed 100 sampled two such, and the leg was pressed in 31 deg askew in their variant."""
+    R = invert(box)[:3, :3] @ S[:3, :3] @ box[:3, :3]
+    return bool(np.abs(R).max(axis=1).min() >= np.cos(np.radians(max_deg)))
 
 
 _CACHE: dict[tuple, list[np.ndarray]] = {}

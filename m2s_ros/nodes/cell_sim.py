@@ -25,7 +25,9 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from m2s_ros.core.drivers.sim import sim_topics
-from m2s_ros.core.geometry import pose_from_json, pose_to_json
+from scipy.spatial.transform import Rotation
+
+from m2s_ros.core.geometry import invert, pose_from_json, pose_to_json
 from m2s_ros.core.paths import PathGuard
 from m2s_ros.core.sim.world import CellWorld, OffTarget, collision_mesh
 from m2s_ros.core.validate import Workspace, check_ids, check_joint_positions, check_number, check_pose
@@ -387,6 +389,7 @@ class CellSimNode(M2SNode):
                 judgement = self.world.fasten(req["part"], req["to"])
                 pose = self.world.part_pose(req["part"])
             except OffTarget as e:
+                self._log_refused(req["part"])
                 raise JsonServiceError("off_target", str(e)) from e
             except (KeyError, ValueError) as e:
                 raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
@@ -396,6 +399,19 @@ class CellSimNode(M2SNode):
         if judgement is not None:
             out["design"] = judgement.to_json()
         return out
+
+    def _log_refused(self, part: str) -> None:
+        """The world's truth on a refusal, into this node's log only (for diagnosis; never sent to the executive,
+        which must not judge by the simulator's poses): the part's pose and, held, its pose in the gripper."""
+        T = self.world.part_pose(part)
+        arm = next((n for n, a in self.world.arms.items() if a.hold_part == part), None)
+        line = f"refused {part} at {np.round(T[:3, 3], 4).tolist()} rotvec " \
+               f"{np.round(Rotation.from_matrix(T[:3, :3]).as_rotvec(), 4).tolist()}"
+        if arm:
+            T_tool_part = invert(self.world.tool_pose(arm)) @ T
+            line += f"; in {arm}'s tool: {np.round(T_tool_part[:3, 3], 4).tolist()} rotvec " \
+                    f"{np.round(Rotation.from_matrix(T_tool_part[:3, :3]).as_rotvec(), 4).tolist()}"
+        self.get_logger().info(line)
 
     def _srv_set_design(self, req: dict[str, Any]) -> dict[str, Any]:
         """The item's design: parts in assembled pose, identical-part classes, connections, the capture range.
