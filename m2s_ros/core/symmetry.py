@@ -8,7 +8,8 @@ revolution). The candidates are the 24 axis-permuting rotations of two frames: t
 minimum-volume box frame (a square board has equal in-plane variances, so its PCA axes may lie anywhere in the
 plane and the PCA frame alone misses its flips; the box frame's axes lie along its edges). A candidate is kept when
 98 % of the moved surface samples lie within `max(tol * extent, 1.5 * spacing)` of the unmoved ones, and is then
-snapped onto the vertices (ICP with Kabsch), so that it is exact.
+snapped onto the vertices (ICP with Kabsch), so that it is exact. It must then turn the box onto itself: that floor is
+looser than a slender part's cross-section, and a square stick's PCA axes may lie at any angle in it.
 """
 from __future__ import annotations
 
