@@ -259,6 +259,44 @@ def test_a_weakly_confirmed_answer_is_searched_again_from_jittered_clouds_and_th
     assert est.estimate(img, clouds)[0].confidence == 0.97 and len(est.inputs) == 1
 
 
+def test_a_search_over_its_cpu_budget_is_not_restarted():
+    """Past budget_s CPU seconds a weakly confirmed answer is kept as it is: no restart widens the search."""
+    import time
+
+    from m2s_ros.core.model.drawing import DrawingPoseEstimator
+    from m2s_ros.core.model.inference import ComponentPose
+
+    class Slow(DrawingPoseEstimator):
+        calls = 0
+
+        def _estimate_once(self, image, clouds, equiv=None, meshes=None):
+            Slow.calls += 1
+            t = time.process_time()
+            while time.process_time() - t < 0.05:  # CPU, not sleep: the budget counts CPU seconds
+                pass
+            return [ComponentPose(np.eye(4), np.eye(4), confidence=0.5)]
+
+    clouds = [np.random.default_rng(0).normal(size=(50, 3))]
+    img = np.zeros((64, 64), np.uint8)
+    assert Slow(network=None, restarts=2, budget_s=0.01).estimate(img, clouds)[0].confidence == 0.5
+    assert Slow.calls == 1
+    Slow.calls = 0
+    Slow(network=None, restarts=2, budget_s=None).estimate(img, clouds)
+    assert Slow.calls == 3
+
+
+def test_a_search_over_its_budget_still_finishes_its_best_arrangement(step1, caplog) -> None:
+    import logging
+
+    est = DrawingPoseEstimator(network=None, budget_s=1e-6)
+    with caplog.at_level(logging.INFO, logger="m2s_ros.core.model.drawing"):
+        poses = est.estimate(step1["image"], step1["clouds"], step1["equiv"], meshes=step1["meshes"])
+    assert "over its budget" in caplog.text
+    assert len(poses) == 3 and all(np.all(np.isfinite(p.T_cam_canon)) for p in poses)
+    assert all(0.0 <= p.confidence <= 1.0 for p in poses)
+    assert est.last_debug.get("score", 0.0) > 0.5  # an arrangement was refined, not the fallback
+
+
 def test_a_part_placed_wrong_does_not_drag_the_others_off_their_lines(step1) -> None:
     """The frame's origin (the parts' centroid) is taken along the viewing axis only: the drawing is centred on
     it, so a leg placed 30 cm off leaves the seat and the other leg where their lines are."""

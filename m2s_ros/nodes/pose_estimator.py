@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from geometry_msgs.msg import PoseArray
 
-from m2s_ros.core.model.drawing import METHODS, make_estimator
+from m2s_ros.core.model.drawing import BUDGET_S, METHODS, make_estimator
 from m2s_ros.core.model.inference import DEFAULT_CHECKPOINT, PoseEstimator
 from m2s_ros.core.model.service import RequestError, estimate_reply
 from m2s_ros.core.paths import PathGuard
@@ -36,6 +36,9 @@ PARAMS = (
               range=(16, 100000), live=True),
     ParamSpec("frame", "manual_step", "frame id of a reply when the request names no step or frame; applies from "
               "the next request", live=True),
+    ParamSpec("search_budget_s", BUDGET_S, "CPU s of one step's drawing search after which it stops widening (no "
+              "second view, no jumps for a runner-up, no restart) and finishes its best arrangement; 0: no budget; "
+              "applies from the next request", range=(0.0, 1e5), live=True),
 )
 
 
@@ -55,6 +58,7 @@ class PoseEstimatorNode(M2SNode):
             if self.method not in METHODS:
                 raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
             self.estimator = make_estimator(self.method, self.checkpoint)
+            self._set_budget(p["search_budget_s"])
             self.get_logger().info(f"pose method {self.method} (checkpoint {self.checkpoint})")
         except (OSError, ValueError, RuntimeError) as e:
             # stay up and say why: /health reports it, every request is answered with the reason
@@ -66,8 +70,14 @@ class PoseEstimatorNode(M2SNode):
         self.json_service("/pose_estimator/estimate", "pose_estimate_request", self.on_estimate,
                           response_schema="pose_estimate_response")
 
+    def _set_budget(self, seconds: float) -> None:
+        if hasattr(self.estimator, "budget_s"):  # the network alone has no search to budget
+            self.estimator.budget_s = float(seconds) or None
+
     def on_parameters_changed(self, changes: dict[str, Any]) -> None:
         # a request reads mesh_points and frame once, when it starts
+        if "search_budget_s" in changes:
+            self._set_budget(changes["search_budget_s"])
         if "mesh_points" in changes:
             self.mesh_points = int(changes["mesh_points"])
         if "frame" in changes:

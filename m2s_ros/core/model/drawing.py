@@ -29,6 +29,7 @@ The method (docs/pose_model.md), for an orthographic line drawing from our rende
 from __future__ import annotations
 
 import itertools
+import time
 import logging
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -55,6 +56,7 @@ REFINE_GATES = (8.0, 6.0, 4.0, 3.0, 3.0, 2.0, 2.0, 2.0)  # px: correspondence ga
 FINE_GATES = (4.0, 3.0, 2.0, 2.0, 1.5, 1.5)  # px: the last refinement's gates, on the drawing at full size
 FREE_MARGIN = 0.02   # F-measure a refinement with each part turned alone must gain over parts turned together
 JUMP_MARGIN = 0.02   # F-measure below the best refined arrangement at which another is not tried further
+BUDGET_S = 180.0     # CPU s of one estimate after which the search stops widening (DrawingPoseEstimator.budget_s)
 DOUBLED_GAIN = 0.005  # F-measure a shown component must add to the render not to be taken for doubling another
 DOUBLED_LOSS = 0.01  # F-measure a doubling component's completion may cost (its lines were the other's anyway)
 
@@ -387,13 +389,17 @@ class DrawingPoseEstimator:
     def __init__(self, network: PoseEstimator | None = None, *, search: bool = True, seed: int = 0,
                  work_size: int = 96, n_scales: int = 28, refine_iters: int = len(REFINE_GATES),
                  restarts: int = 2, restart_below: float = 0.9, restart_jitter: float = 1e-4,
-                 fine_size: int = 576):
+                 fine_size: int = 576, budget_s: float | None = BUDGET_S):
         self.network = network
         self.search = search
         # multi-start: the search is not convex, and a 10 um change of a cloud can turn a 0.92 answer into a 0.51
         # one (the main job's step 2); below `restart_below` it starts again from jittered clouds and keeps the answer
         # whose weakest component the drawing confirms best
         self.restarts, self.restart_below, self.restart_jitter = restarts, restart_below, restart_jitter
+        # CPU seconds of one estimate after which it stops widening its search (no second view, no jumps for a
+        # runner-up, no restart) and finishes the best arrangement so far: the box's seed-16 step 2 took 963 s
+        self.budget_s = budget_s
+        self._t0 = 0.0
         self.method = "ours" if network is not None else "search"
         self.seed = seed
         self.work_size = work_size
@@ -448,11 +454,12 @@ class DrawingPoseEstimator:
     def estimate(self, image: np.ndarray, clouds: Sequence[np.ndarray], equiv: Sequence[int] | None = None,
                  meshes: Sequence[Sequence[trimesh.Trimesh]] | None = None) -> list[ComponentPose]:
         """Poses of the components in the drawing's camera frame, each with the drawing's confidence."""
+        self._t0 = time.process_time()
         best = self._estimate_once(image, clouds, equiv, meshes)
         debug = self.last_debug
         rng = np.random.default_rng(self.seed)
         for _ in range(self.restarts):
-            if min(p.confidence for p in best) >= self.restart_below:
+            if min(p.confidence for p in best) >= self.restart_below or self._over_budget("restart"):
                 break
             jittered = [np.asarray(c, float) + rng.normal(0.0, self.restart_jitter, np.shape(c)) for c in clouds]
             again = self._estimate_once(image, jittered, equiv, meshes)
@@ -474,6 +481,8 @@ class DrawingPoseEstimator:
         for az, el, vscore in estimate_views(drawing, top=2):
             if arrangements and max(a["score"] for a in arrangements) > 0.97:
                 break  # the first view already explains the drawing
+            if arrangements and self._over_budget("second view"):
+                break
             R_view = view_rotation(az, el)
             for c_ix, c in enumerate(comps):
                 extra = [net[c_ix].T_cam_canon[:3, :3]] if net is not None else []
@@ -493,7 +502,7 @@ class DrawingPoseEstimator:
         top = max((r[0]["score"] for r in refined), default=0.0)
         for sol, rotations in refined:
             # the jumps between minima (half the CPU of a step) only for an arrangement that may still win
-            if sol["score"] < top - JUMP_MARGIN:
+            if sol["score"] < top - JUMP_MARGIN or (best is not None and self._over_budget("runner-up")):
                 continue
             for c, rots in zip(comps, rotations):
                 c.rotations = rots
@@ -515,6 +524,14 @@ class DrawingPoseEstimator:
             T[:3, 3] = best["t"][k]
             out.append(ComponentPose(T_cam_canon=T, T_mesh_canon=c.T_in_canon, confidence=float(best["conf"][k])))
         return out
+
+    def _over_budget(self, skipped: str) -> bool:
+        """Has this estimate used its CPU budget? (logged with what is skipped for it)"""
+        used = time.process_time() - self._t0
+        if self.budget_s is None or used <= self.budget_s:
+            return False
+        log.info("pose search over its budget (%.0f of %.0f CPU s): %s skipped", used, self.budget_s, skipped)
+        return True
 
     def _fallback(self, comps: list[Component], net: list[ComponentPose] | None) -> list[ComponentPose]:
         if net is not None:
