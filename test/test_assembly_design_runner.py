@@ -301,6 +301,23 @@ def test_the_insertion_search_finds_the_slot_a_biased_placement_misses(tmp_path,
     assert f"in at try {parts[0]['search_tries']} of the insertion search" in design_text(parts[:1])  # the report
 
 
+def test_a_placement_too_high_is_found_by_a_lowered_layer_of_the_search(tmp_path, meshes, design):
+    """Every placement lands 13 mm too high and 8 mm aside: no level offset brings it within the 10 mm capture, the
+    layer a search_step lower does; without layers the same step fails off_target."""
+    for layers, done in ((1, 3), (0, 0)):
+        cell = SearchingCell(meshes, design, place_error=make_pose((0.008, 0.0, 0.013)))
+        r = _search_runner(tmp_path, cell, meshes, name=f"high{layers}")
+        r.search_layers = layers
+        summary = r.run()
+        assert summary["steps_done"] == done, summary["failed"]
+        if layers:
+            events = [json.loads(line) for line in (tmp_path / "high1" / "events.jsonl").read_text().splitlines()]
+            first = next(e for e in events if e["event"] == "insertion_search")
+            assert first["found"] and first["offset_mm"][2] == -7.0 and first["tries"] >= 19  # after the 18 level ones
+        else:
+            assert summary["failed"]["reason"].startswith("off_target") and len(cell.tries) == 18
+
+
 def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_worlds_error(tmp_path, meshes,
                                                                                              design):
     """A part turned 10 deg is not taken at any offset: off_target, nothing fastened, the arm lets go. The offsets

@@ -73,6 +73,9 @@ PARAMS = (
     ParamSpec("insertion_search_rings", 3, "rings of the insertion search (1 + 6 + 12 + 18 tries with 3: out to "
               "21 mm, which with the world's 10 mm capture reaches a slot 31 mm off; the main job's estimate put a "
               "leg 25.6 mm off, past the 2 rings' reach)", range=(0, 4), live=True),
+    ParamSpec("insertion_search_layers", 1, "the insertion search's centre and rings again this many times, each "
+              "insertion_search_step lower: the insertion stops at its target, and one too high leaves the part above "
+              "its slot (a box slat 10 mm high was refused at every level offset)", range=(0, 3), live=True),
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
     ParamSpec("refusal_look_backoff", 0.08, "m: before the insertion search's first try the refused part is backed "
@@ -853,8 +856,8 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
-        for name in ("insertion_search_step", "insertion_search_rings", "insertion_backoff", "in_hand_max_shift",
-                     "above_target_max_turn", "refusal_look_backoff", "in_hand_keep_shift"):
+        for name in ("insertion_search_step", "insertion_search_rings", "insertion_search_layers", "insertion_backoff",
+                     "in_hand_max_shift", "above_target_max_turn", "refusal_look_backoff", "in_hand_keep_shift"):
             if name in values:
                 setattr(self, name, values[name])
 
@@ -950,7 +953,7 @@ class AssemblyExecutive(M2SNode):
             progress=lambda k, n, phase, msg: self._progress(prepared, record, k, n, phase, msg), cancel=self._cancel,
             table_size=self.cell.table_size, min_pose_confidence=job.min_pose_confidence,
             search_step=0.0 if port.hardware else float(self.insertion_search_step),
-            search_rings=int(self.insertion_search_rings),
+            search_rings=int(self.insertion_search_rings), search_layers=int(self.insertion_search_layers),
             arm_bases={a: self.cell.arms[a].base[:3, 3] for a in job.arms if a in self.cell.arms},
             reach=reachable_region(self.cell)[2])
         summary = runner.run()

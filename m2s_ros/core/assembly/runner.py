@@ -135,7 +135,7 @@ class AssemblyRunner:
                  progress: Callable[[int, int, str, str], None] | None = None,
                  cancel: threading.Event | None = None, table_size: Sequence[float] | None = None,
                  min_pose_confidence: float = 0.5, search_step: float = 0.0, search_rings: int = 2,
-                 arm_bases: dict[str, Sequence[float]] | None = None, reach: float | None = None):
+                 search_layers: int = 0, arm_bases: dict[str, Sequence[float]] | None = None, reach: float | None = None):
         self.port, self.record, self.meshes, self.graph = port, record, meshes, graph
         self.manual_images, self.arms = manual_images, arms
         self.pose_source = pose_source
@@ -171,6 +171,7 @@ class AssemblyRunner:
         self.ended = False
         # the insertion search (a port with `reinsert`): offsets across the insertion axis, 0: no search
         self.search_step, self.search_rings = float(search_step), int(search_rings)
+        self.search_layers = int(search_layers)  # the same pattern again, each a search_step lower
         self._step_correction: np.ndarray | None = None  # what an earlier part of this step needed to go in
 
     # -- bookkeeping ------------------------------------------------------------------------------------------
@@ -576,14 +577,19 @@ class AssemblyRunner:
     def search_offsets(self) -> list[np.ndarray]:
         """World offsets (m) across the insertion axis (straight down): first what an earlier part of this step needed
         (the offset it went in at, or where it was seen gone in less its target), then rings of 6, 12, ... points
-        `search_step` apart. The world's measured error never steers it."""
+        `search_step` apart; then, `search_layers` times, the centre and the rings again, each layer a `search_step`
+        lower. The insertion stops where its target is, and a target too high leaves the part above its slot: a
+        box slat 10 mm high and 17 mm aside was refused at every offset of the level rings (layout 100, session 14);
+        a target too low is harmless, the part is stopped on its mate. The world's measured error never steers it."""
         out = []
         if self._step_correction is not None:
             out.append(self._step_correction)
-        for r in range(1, self.search_rings + 1):
-            n = 6 * r
-            for a in np.arange(n) * 2 * np.pi / n:
-                out.append(r * self.search_step * np.array([np.cos(a), np.sin(a), 0.0]))
+        ring = [r * self.search_step * np.array([np.cos(a), np.sin(a), 0.0])
+                for r in range(1, self.search_rings + 1) for a in np.arange(6 * r) * 2 * np.pi / (6 * r)]
+        out += ring
+        for k in range(1, self.search_layers + 1):
+            down = np.array([0.0, 0.0, -k * self.search_step])
+            out += [down] + [o + down for o in ring]
         return out
 
     def _fasten_searching(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray
