@@ -180,6 +180,34 @@ def test_a_leg_in_front_of_a_leg_only_doubles_its_lines() -> None:
     assert est._doubles(drawing, comps, R, moved, s, 2)
 
 
+def test_a_doubling_leg_goes_to_a_free_corner_even_when_every_copy_adds_nothing(monkeypatch) -> None:
+    """Where every candidate copy adds nothing to the render either (a slot the drawing all but hides shows a
+    sliver that is on the ink anyway: the stool's layout 110 and 111), the leg doubling a base leg still goes to a
+    free corner, the best-scoring copy farthest from the others, and is not left where it doubles."""
+    from m2s_ros.core.model.drawing import _gap, _pose
+    from m2s_ros.core.planning.collision import convex_from_points
+
+    est, drawing, comps, R, t, s, base_legs = _hidden_leg_step()
+    front = min(base_legs, key=lambda c: c[2])
+    hulls = [[convex_from_points(np.asarray(p.vertices, float)) for p in c.parts] for c in comps]
+    gap = -1.0
+    for d in np.arange(0.030, 0.070, 0.0005):  # beside the base leg, touching it: neither inside nor floating
+        moved = t.copy()
+        moved[2] += front - _centre(comps, 2, R, t) + d * R[2][:, 1]  # across the leg (axis 0 is its length)
+        gap = _gap(hulls[2], _pose(R[2], moved[2]), hulls[0], _pose(R[0], t[0]))
+        if gap > 0.0:
+            break
+    assert 0.0 < gap < 0.002
+    # this leg doubles the base leg's lines, and so would each of its copies
+    monkeypatch.setattr(DrawingPoseEstimator, "_doubles", lambda self, dr, cs, R_, t_, s_, k, f=None: k == 2)
+    f1, conf = est.score(drawing, comps, R, moved, s)
+    done = est._complete(drawing, comps, {"R": R.copy(), "t": moved, "s": s, "score": f1, "conf": conf})
+    free = [_centre(comps, 1, R, t), _centre(comps, 2, R, t)]
+    got = _centre(comps, 2, done["R"], done["t"])
+    assert min(np.linalg.norm(got - f) for f in free) < 0.002
+    assert 2 in done.get("completed", {})
+
+
 def test_the_joint_refinement_keeps_square_parts_square(step1) -> None:
     """Started 3 px off on each leg, the refinement keeps the legs' rotations relative to the seat (the parts turn
     together) and brings the legs closer. Not all the way: a leg's position along its length shows only at its

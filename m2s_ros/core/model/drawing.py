@@ -59,6 +59,7 @@ JUMP_MARGIN = 0.02   # F-measure below the best refined arrangement at which ano
 BUDGET_S = 180.0     # CPU s of one estimate after which the search stops widening (DrawingPoseEstimator.budget_s)
 DOUBLED_GAIN = 0.005  # F-measure a shown component must add to the render not to be taken for doubling another
 DOUBLED_LOSS = 0.01  # F-measure a doubling component's completion may cost (its lines were the other's anyway)
+TIE_F1 = 0.002       # F-measure within which two completions of a doubling part tie (the one apart from copies wins)
 
 
 def axis_turns() -> np.ndarray:
@@ -949,10 +950,12 @@ class DrawingPoseEstimator:
                        if _same_shape(mk, p)]
             taken = [Q[:3, 3] for Q in sources]
             best = None
+            shown = []  # candidates that double lines in their turn: (F1, distance to the nearest copy, ...)
             for Q in sources:
                 for W in syms:
                     Tk = W @ Q
-                    if min(np.linalg.norm(Tk[:3, 3] - c) for c in taken) < 0.5 * float(_shape_key(mk)[0]):
+                    apart = min(np.linalg.norm(Tk[:3, 3] - c) for c in taken)
+                    if apart < 0.5 * float(_shape_key(mk)[0]):
                         continue  # onto a copy that is already there
                     if pen(k, Tk) > max_pen:
                         continue
@@ -960,9 +963,20 @@ class DrawingPoseEstimator:
                     R2[k], t2[k] = Tk[:3, :3], Tk[:3, 3]
                     f1, c2 = self.score(drawing, comps, R2, t2, s)
                     if doubled and self._doubles(drawing, comps, R2, t2, s, k, f1):
+                        shown.append((f1, apart, R2, t2, c2))
                         continue
                     if best is None or f1 > best[0]:
                         best = (f1, R2, t2, c2)
+            if best is None and shown:
+                # every copy adds nothing either: a slot the drawing all but hides shows a sliver that is on the
+                # ink anyway (the stool's layout 110, step 2: the free corner at F1 1.000 was refused, and the leg
+                # stayed 62 mm behind a base leg, on its lines). Of the best, the one farthest from the copies:
+                # a slot, not a place beside a part
+                top = max(c[0] for c in shown)
+                f1, _apart, R2, t2, c2 = max((c for c in shown if c[0] >= top - TIE_F1), key=lambda c: c[1])
+                best = (f1, R2, t2, c2)
+            log.debug("component %d: conf %.3f inside %s doubled %s; best copy F1 %s (now %.3f)", k, conf[k], inside,
+                      doubled, None if best is None else round(best[0], 3), score)
             if best is None or (not inside and best[0] <= score
                                 and not (doubled and best[0] >= score - DOUBLED_LOSS)):
                 continue
