@@ -26,7 +26,8 @@ def cmd_up(a: argparse.Namespace) -> int:
     nodes = [n.strip() for n in a.nodes.split(",") if n.strip()] if a.nodes else DEFAULT_NODES
     domain = _domain(a.domain_id)
     orch = Orchestrator(nodes=nodes, config=a.config, domain_id=domain, max_restarts=a.max_restarts,
-                        run_dir=Path(a.run_dir) if a.run_dir else None, graph_cache=graph_cache_file(domain))
+                        run_dir=Path(a.run_dir) if a.run_dir else None, graph_cache=graph_cache_file(domain),
+                        standby=not a.no_standby)
     print(f"m2s-cell: domain {domain}, config {orch.config}, logs in {orch.run_dir}", flush=True)
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -114,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--max-restarts", type=int, default=3)
     up.add_argument("--start-timeout", type=float, default=120.0)
     up.add_argument("--run-dir", default=None)
+    up.add_argument("--no-standby", action="store_true",
+                    help="no standby processes: a restart starts a new interpreter (saves ~0.7 GB for the cell)")
     up.set_defaults(fn=cmd_up)
     down = sub.add_parser("down", help="stop the cell started by `up` in this domain")
     down.add_argument("--domain-id", type=int, default=None)

@@ -10,12 +10,27 @@ unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it) 
 
 Discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) whatever the calling shell says; widening
 it is explicit: `Orchestrator(discovery_range="SUBNET")` or the environment variable M2S_DISCOVERY_RANGE.
+
+Standby processes (`standby=True`, the default): each live node gets one spare process (m2s_ros.ros.standby) that
+has loaded the node's module, the modules its start-up imports (WARM_MODULES) and its message types, but has not
+called rclpy.init: it is not on the ROS graph. A restart hands the node to its spare instead of starting a new
+interpreter (imports were 1.5-18 s of a restart on session 15's loaded 2-core machine); the restart budget, backoff
+and cell health are the same either way, a spare is only a faster way to spawn. A new spare is started once the
+node has run `standby_delay_s`, one warming at a time (a spare's imports cost a node start's CPU). A spare that
+dies before going live is replaced only after its node's next restart (which starts a new interpreter): one that
+cannot import does not loop.
+
+A spare's memory is the cost (MB when warm, measured in session 15; RSS counts the shared libraries in full, USS is
+its own pages): cell_sim 133 RSS / 78 USS, each arm driver 96 / 51, scene_perception 106 / 57, manual_planner
+110 / 55, pose_estimator 325 / 202 (torch), motion_planner 180 / 86, assembly_executive 146 / 81; the whole cell's
+8 spares 1.19 GB RSS, 0.71 GB PSS, 0.66 GB USS. Each event `standby_warm` logs its RSS.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -48,6 +63,14 @@ NODE_MODULES: dict[str, str] = {
     "assembly_executive": "m2s_ros.nodes.assembly_executive",
 }
 DEFAULT_NODES = list(NODE_MODULES)
+
+# node module -> modules its start-up imports inside functions (a standby imports them too); found by diffing
+# sys.modules between a node's import and its executor's spin
+WARM_MODULES: dict[str, tuple[str, ...]] = {
+    "m2s_ros.nodes.cell_sim": ("m2s_ros.core.sim.persist", "m2s_ros.core.sim.render"),
+    "m2s_ros.nodes.scene_perception": ("m2s_ros.core.perception.fixtures",),
+    "m2s_ros.nodes.motion_planner": ("m2s_ros.core.mesh",),  # trimesh, scipy
+}
 
 
 class NodeStartError(RuntimeError):
@@ -101,6 +124,45 @@ class DomainLock:
 
 
 @dataclass
+class Standby:
+    """A node's spare process, warming or warm; `spec` is what the node would be started with (module, arguments,
+    environment): a spare goes live only for the same."""
+
+    proc: subprocess.Popen
+    spec: tuple
+    warm_s: float | None = None
+    rss_kb: int | None = None
+
+    def read_warm(self) -> bool:
+        """True once it said it is warm (read without blocking)."""
+        if self.warm_s is None and self.proc.stdout is not None \
+                and select.select([self.proc.stdout], [], [], 0)[0]:
+            words = self.proc.stdout.readline().split()
+            if len(words) == 3 and words[0] == b"warm":
+                self.warm_s, self.rss_kb = float(words[1]), int(words[2])
+        return self.warm_s is not None
+
+    def go(self) -> bool:
+        """Make it the node; False when it is gone already."""
+        self.proc.stdout.close()
+        try:
+            self.proc.stdin.write(b"go\n")
+            self.proc.stdin.close()
+        except (OSError, ValueError):  # it died: the pipe has no reader
+            return False
+        return self.proc.poll() is None
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+        for pipe in (self.proc.stdin, self.proc.stdout):
+            try:
+                pipe.close()
+            except OSError:  # a write end whose reader is gone
+                pass
+
+
+@dataclass
 class ManagedNode:
     name: str
     module: str
@@ -112,6 +174,9 @@ class ManagedNode:
     log_file: object = None
     restart_times: deque = field(default_factory=deque)  # monotonic times of the restarts inside the window
     gave_up: bool = False
+    standby: Standby | None = None
+    standby_failed: bool = False  # a spare died before going live: none again until the node restarts
+    started_at: float = 0.0  # monotonic time of the last spawn
 
     @property
     def pid(self) -> int | None:
@@ -170,6 +235,8 @@ class Orchestrator:
         restart_window_s: float = 60.0,
         discovery_range: str | None = None,
         graph_cache: Path | None = None,
+        standby: bool = True,
+        standby_delay_s: float = 5.0,
     ):
         names = nodes or DEFAULT_NODES
         unknown = [n for n in names if n not in NODE_MODULES]
@@ -184,6 +251,9 @@ class Orchestrator:
         self.max_restarts = max_restarts
         self.restart_window_s = float(restart_window_s)
         self.backoff_s = backoff_s
+        self.standby = standby
+        self.standby_delay_s = float(standby_delay_s)
+        self.warm_modules = dict(WARM_MODULES)
         node_args = node_args or {}
         self.nodes = [
             ManagedNode(n, NODE_MODULES[n], self.run_dir / f"{n}.log", node_args.get(n, [])) for n in names
@@ -209,22 +279,110 @@ class Orchestrator:
         log.info("%s %s", kind, " ".join(f"{k}={v}" for k, v in fields.items()))
 
     # -- processes --------------------------------------------------------------------------------------------
-    def _spawn(self, node: ManagedNode) -> None:
-        cmd = [
-            sys.executable, "-m", node.module, "--ros-args",
+    def _node_args(self, node: ManagedNode) -> list[str]:
+        return [
+            "--ros-args",
             "-r", f"__node:={node.name}",
             "--params-file", str(self.config),  # parsed once, by rcl: the node reads its values from its parameters
             *node.extra_args,
         ]
-        node.log_file = open(node.log_path, "a")
-        node.log_file.write(f"--- start {time.strftime('%H:%M:%S')} (restart {node.restarts}) ---\n")
-        node.log_file.flush()
-        node.proc = subprocess.Popen(
-            cmd, stdout=node.log_file, stderr=subprocess.STDOUT, env=self.env, cwd=str(REPO_ROOT),
+
+    def _popen(self, cmd: list[str], **kwargs: object) -> subprocess.Popen:
+        return subprocess.Popen(
+            cmd, env=self.env, cwd=str(REPO_ROOT),
             start_new_session=True,  # Ctrl-C in the terminal reaches the orchestrator only; it stops nodes in order
             pass_fds=(self._domain_lock.fd,) if self._domain_lock.fd is not None else (),  # held while it lives
-        )
-        self._event("spawn", node=node.name, pid=node.proc.pid)
+            **kwargs)
+
+    def _spawn(self, node: ManagedNode) -> None:
+        """Start the node: its warm spare goes live when it has one started for the same command, else a new
+        process."""
+        args = self._node_args(node)
+        spare = self._take_standby(node, (node.module, tuple(args), dict(self.env)))
+        if node.log_file:
+            node.log_file.close()
+        node.log_file = open(node.log_path, "a")
+        node.log_file.write(f"--- start {time.strftime('%H:%M:%S')} (restart {node.restarts}"
+                            + (f", standby pid {spare.proc.pid}" if spare else "") + ") ---\n")
+        node.log_file.flush()
+        if spare is not None and spare.go():
+            node.proc = spare.proc
+        else:
+            if spare is not None:  # it died between the last check and now
+                self._event("standby_lost", node=node.name, pid=spare.proc.pid, code=spare.proc.poll())
+                node.log_file.write(f"--- standby pid {spare.proc.pid} was gone: a new process ---\n")
+                node.log_file.flush()
+                spare.kill()
+                spare = None
+            node.proc = self._popen([sys.executable, "-m", node.module, *args], stdout=node.log_file,
+                                    stderr=subprocess.STDOUT)
+            node.standby_failed = False  # a spare is tried again (once) for the new process
+        node.started_at = time.monotonic()
+        self._event("spawn", node=node.name, pid=node.proc.pid, standby=spare is not None)
+
+    # -- standby processes ------------------------------------------------------------------------------------
+    def _take_standby(self, node: ManagedNode, spec: tuple) -> Standby | None:
+        spare, node.standby = node.standby, None
+        if spare is None:
+            return None
+        if spare.proc.poll() is None and spare.spec == spec:
+            return spare
+        self._event("standby_dropped", node=node.name, pid=spare.proc.pid, code=spare.proc.poll(),
+                    why="died" if spare.proc.poll() is not None else "started with other arguments or environment")
+        spare.kill()
+        return None
+
+    def _start_standby(self, node: ManagedNode) -> None:
+        args = self._node_args(node)
+        cmd = [sys.executable, "-m", "m2s_ros.ros.standby", "--log", str(node.log_path),
+               *(f"--warm={m}" for m in self.warm_modules.get(node.module, ())), node.module, *args]
+        with open(self.run_dir / f"{node.name}.standby.log", "a") as err:
+            err.write(f"--- standby {time.strftime('%H:%M:%S')} ---\n")
+            err.flush()
+            proc = self._popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err)
+        node.standby = Standby(proc, (node.module, tuple(args), dict(self.env)))
+        self._event("standby", node=node.name, pid=proc.pid)
+
+    def _drop_standby(self, node: ManagedNode) -> None:
+        if node.standby is not None:
+            node.standby.kill()
+            node.standby = None
+
+    def _tend_standbys(self) -> None:
+        """Note spares that got warm or died; start a missing one, one warming at a time (the caller holds the
+        lock)."""
+        warming = False
+        for n in self.nodes:
+            sb = n.standby
+            if sb is None:
+                continue
+            if sb.proc.poll() is not None:
+                n.standby, n.standby_failed = None, True
+                sb.kill()
+                self._event("standby_died", node=n.name, pid=sb.proc.pid, code=sb.proc.returncode)
+                log.warning("the standby process of %s exited (%s) before it was needed: its next restart starts "
+                            "a new process (see %s)", n.name, sb.proc.returncode,
+                            self.run_dir / f"{n.name}.standby.log")
+            elif sb.warm_s is None:
+                if sb.read_warm():
+                    self._event("standby_warm", node=n.name, pid=sb.proc.pid, seconds=sb.warm_s,
+                                rss_mb=round(sb.rss_kb / 1024))
+                else:
+                    warming = True
+        if warming or not self.standby:
+            return
+        now = time.monotonic()
+        for n in self.nodes:
+            if n.standby is None and not n.standby_failed and not n.gave_up and n.alive() \
+                    and now - n.started_at >= self.standby_delay_s:
+                self._start_standby(n)
+                return
+
+    def standby_settled(self) -> bool:
+        """True when every live node that can have a spare has a warm one (always, with standby off)."""
+        with self._lock:
+            return all(n.standby is not None and n.standby.warm_s is not None
+                       for n in self.nodes if self.standby and not n.standby_failed and not n.gave_up)
 
     def _probe_node(self):
         if self._probe is None:
@@ -281,7 +439,8 @@ class Orchestrator:
     def health(self) -> dict[str, object]:
         """The cell's health: unhealthy once a node gave up (or is dead and not being restarted)."""
         gave_up = [n.name for n in self.nodes if n.gave_up]
-        nodes = {n.name: {"alive": n.alive(), "pid": n.pid, "restarts": n.restarts, "gave_up": n.gave_up}
+        nodes = {n.name: {"alive": n.alive(), "pid": n.pid, "restarts": n.restarts, "gave_up": n.gave_up,
+                          "standby_pid": sb.proc.pid if (sb := n.standby) else None}
                  for n in self.nodes}
         return {"healthy": not gave_up, "gave_up": gave_up, "nodes": nodes,
                 "restart_budget": {"max_restarts": self.max_restarts, "window_s": self.restart_window_s}}
@@ -296,8 +455,8 @@ class Orchestrator:
 
     def supervise_once(self) -> list[str]:
         """Restart dead nodes: at most max_restarts in any restart_window_s, with exponential backoff over the
-        restarts in the window; a node past that gives up and the cell is unhealthy. Returns the names restarted
-        now."""
+        restarts in the window; a node past that gives up and the cell is unhealthy. Then tend the standby
+        processes. Returns the names restarted now."""
         restarted = []
         if self._stopping.is_set():
             return restarted
@@ -312,6 +471,7 @@ class Orchestrator:
                     recent = len(n.restart_times)
                     if recent >= self.max_restarts:
                         n.gave_up = True
+                        self._drop_standby(n)
                         self._event("gave_up", node=n.name, code=n.proc.returncode, restarts=n.restarts,
                                     window_s=self.restart_window_s)
                         log.error("cell unhealthy: %s died %d times within %.0f s and is not restarted again "
@@ -329,6 +489,7 @@ class Orchestrator:
                     self._event("restarted", node=n.name, pid=n.pid, restarts=n.restarts)
                     self._write_cell_json()
                     restarted.append(n.name)
+            self._tend_standbys()
         return restarted
 
     def settle_graph_cache(self, timeout_s: float = 15.0, poll_s: float = 0.1) -> bool:
@@ -355,11 +516,14 @@ class Orchestrator:
                     log.warning("graph cache not written: %s: %s", type(e).__name__, e)
 
     def stop(self, grace_s: float = 4.0) -> None:
-        """Stop every node in reverse start order: SIGINT, then SIGTERM, then SIGKILL."""
-        if self._stopping.is_set() and all(not n.alive() for n in self.nodes):
+        """Kill the standby processes, then stop every node in reverse start order: SIGINT, then SIGTERM, then
+        SIGKILL."""
+        if self._stopping.is_set() and all(not n.alive() and n.standby is None for n in self.nodes):
             return
         self._stopping.set()
         with self._lock:
+            for n in self.nodes:
+                self._drop_standby(n)
             for n in reversed(self.nodes):
                 if n.alive():
                     n.proc.send_signal(signal.SIGINT)
