@@ -15,7 +15,8 @@ trajectories on the arms' joint_trajectory topics, and counts:
 `--faults NODES` also runs a `--job` assembly (stool_gt) per node and point (before the first motion, mid-step,
 between steps), kills the node with SIGKILL there and reports {node, at, restarted_s, resumed, steps_done,
 steps_total} per fault under `faults`. `--restarts N` kills each of `--nodes` in an idle cell, N rounds, and reports
-{node, respawned_s, back_s} under `restarts` (back: its health answers the orchestrator again).
+{node, respawned_s, back_s, standby} under `restarts` (back: its health answers the orchestrator again; standby: its
+warm spare took over; `--no-standby`: the cell runs without spares).
 
 JSON keys: inputs, crashes, hangs, unclear, outside_reads, outside_writes, accepted, faults, seconds, per_service,
 samples. The corpus itself (`corpus()`) is ROS-free.
@@ -536,9 +537,11 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
     return out
 
 
-def run_restarts(nodes: list[str], domain_id: int, rounds: int = 1, apart_s: float = 3.0) -> list[dict[str, Any]]:
-    """kill -9 each node of an idle cell in turn: {node, respawned_s, back_s} (back: its health answers the
-    orchestrator's probe again), `apart_s` between kills."""
+def run_restarts(nodes: list[str], domain_id: int, rounds: int = 1, apart_s: float = 3.0,
+                 standby: bool = True) -> list[dict[str, Any]]:
+    """kill -9 each node of an idle cell in turn: {node, respawned_s, back_s, standby} (back: its health answers the
+    orchestrator's probe again; standby: a warm spare took over), `apart_s` between kills; with `standby`, each
+    kill waits until every node has a warm spare (at rest, as an idle cell is)."""
     import signal
 
     from m2s_ros.ros.testing import running_cell
@@ -546,12 +549,16 @@ def run_restarts(nodes: list[str], domain_id: int, rounds: int = 1, apart_s: flo
     out = []
     stage = REPO_ROOT / "runs" / "robustness" / time.strftime("restarts-%Y%m%d-%H%M%S")
     with running_cell(nodes=nodes, domain_id=domain_id, run_dir=stage / "cell", backoff_s=0.5,
-                      restart_window_s=60.0, max_restarts=3 * rounds + 1) as cell:
+                      restart_window_s=60.0, max_restarts=3 * rounds + 1, standby=standby) as cell:
         orch = cell.orchestrator
         time.sleep(apart_s)
         for _ in range(rounds):
             for name in nodes:
+                t_settle = time.monotonic() + 180
+                while not orch.standby_settled() and time.monotonic() < t_settle:
+                    time.sleep(0.2)
                 node = orch.node(name)
+                spare = node.standby.proc.pid if node.standby else None
                 old, t0, respawned = node.pid, time.monotonic(), None
                 os.kill(old, signal.SIGKILL)
                 while time.monotonic() - t0 < 60:
@@ -561,7 +568,7 @@ def run_restarts(nodes: list[str], domain_id: int, rounds: int = 1, apart_s: flo
                         break
                     time.sleep(0.1)
                 rec = {"node": name, "respawned_s": round(respawned or -1.0, 2),
-                       "back_s": round(time.monotonic() - t0, 2)}
+                       "back_s": round(time.monotonic() - t0, 2), "standby": spare is not None and node.pid == spare}
                 log.info("restart %s", rec)
                 out.append(rec)
                 time.sleep(apart_s)
@@ -584,6 +591,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-inputs", action="store_true", help="only the faults (skip the bad-input corpus)")
     ap.add_argument("--restarts", type=int, default=0, metavar="ROUNDS",
                     help="kill -9 each of --nodes in an idle cell, ROUNDS times, and time it back in service")
+    ap.add_argument("--no-standby", action="store_true",
+                    help="--restarts without standby processes (every restart starts a new interpreter)")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -607,7 +616,7 @@ def main(argv: list[str] | None = None) -> int:
             kill = ASSEMBLY_NODES if a.faults == "all" else [n.strip() for n in a.faults.split(",") if n.strip()]
             r["faults"] = run_faults(a.domain_id + 1, a.job, kill, [x for x in a.points.split(",") if x])
         if a.restarts:
-            r["restarts"] = run_restarts(nodes, a.domain_id + 2, a.restarts)
+            r["restarts"] = run_restarts(nodes, a.domain_id + 2, a.restarts, standby=not a.no_standby)
     if not a.json:
         for k in ("inputs", "crashes", "hangs", "unclear", "outside_reads", "outside_writes", "accepted",
                   "trajectory_moved", "seconds"):
@@ -616,7 +625,8 @@ def main(argv: list[str] | None = None) -> int:
         for s, c in r.get("per_service", {}).items():
             print(f"  {s:<32} {c}")
         for x in r.get("restarts", []):
-            print(f"  restart {x['node']:<22} respawned {x['respawned_s']:5.2f} s, back {x['back_s']:5.2f} s")
+            print(f"  restart {x['node']:<22} respawned {x['respawned_s']:5.2f} s, back {x['back_s']:5.2f} s"
+                  + (" (standby)" if x.get("standby") else ""))
     print(json.dumps({"bench": "robustness", **r}) if a.json else "")
     return 0
 
