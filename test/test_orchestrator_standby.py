@@ -42,7 +42,8 @@ if __name__ == "__main__":
 def _orch(tmp_path, module: str = "m2s_fake_node", **kwargs) -> tuple[Orchestrator, ManagedNode]:
     (tmp_path / "mods").mkdir(exist_ok=True)
     (tmp_path / "mods" / f"{module}.py").write_text(FAKE)
-    kwargs = {"max_restarts": 3, "backoff_s": 0.01, "restart_window_s": 60.0, "standby_delay_s": 0.0, **kwargs}
+    kwargs = {"max_restarts": 3, "backoff_s": 0.01, "restart_window_s": 60.0, "standby_delay_s": 0.0, "standby": True,
+              **kwargs}
     orch = Orchestrator(nodes=["assembly_executive"], run_dir=tmp_path / "cell", **kwargs)
     orch.env.update(PYTHONPATH=str(tmp_path / "mods"), FAKE_OUT=str(tmp_path / "out.jsonl"),
                     FAKE_DIE=str(tmp_path / "die"))
@@ -219,7 +220,7 @@ def test_a_real_node_spare_is_off_the_graph_and_goes_on_with_the_run_time_state(
             time.sleep(0.2)
 
     with running_cell(nodes=["assembly_executive"], domain_id=73, run_dir=tmp_path / "cell", backoff_s=0.2,
-                      standby_delay_s=0.0) as cell:
+                      standby=True, standby_delay_s=0.0) as cell:
         orch = cell.orchestrator
         node = orch.node("assembly_executive")
         req = SetParameters.Request()

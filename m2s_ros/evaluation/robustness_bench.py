@@ -485,7 +485,7 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
     args = {"assembly_executive": ["-p", f"job:={job}", "-p", f"run_root:={stage / 'jobs'}"]}
     out: list[dict] = []
     with running_cell(nodes=ASSEMBLY_NODES, domain_id=domain_id, run_dir=stage / "cell", node_args=args,
-                      backoff_s=0.5, restart_window_s=60.0, max_restarts=3) as cell:
+                      backoff_s=0.5, restart_window_s=60.0, max_restarts=3, standby=True) as cell:
         orch = cell.orchestrator
         msgs: list[dict] = []
         # a deep reader history: the status topic is latched with depth 1, and "start" is followed within ms by

@@ -11,7 +11,9 @@ unhealthy, which the orchestrator logs as an error (so `m2s-cell up` prints it) 
 Discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) whatever the calling shell says; widening
 it is explicit: `Orchestrator(discovery_range="SUBNET")` or the environment variable M2S_DISCOVERY_RANGE.
 
-Standby processes (`standby=True`, the default): each live node gets one spare process (m2s_ros.ros.standby) that
+Standby processes (`standby=True`: `m2s-cell up` and the fault harness; off by default, since a short-lived cell, a
+test's, an evaluation's or the main job's, would only pay their warm-up CPU on 2 cores): each live node gets one
+spare process (m2s_ros.ros.standby) that
 has loaded the node's module, the modules its start-up imports (WARM_MODULES) and its message types, but has not
 called rclpy.init: it is not on the ROS graph. A restart hands the node to its spare instead of starting a new
 interpreter (imports were 1.5-18 s of a restart on session 15's loaded 2-core machine); the restart budget, backoff
@@ -235,7 +237,7 @@ class Orchestrator:
         restart_window_s: float = 60.0,
         discovery_range: str | None = None,
         graph_cache: Path | None = None,
-        standby: bool = True,
+        standby: bool = False,
         standby_delay_s: float = 5.0,
     ):
         names = nodes or DEFAULT_NODES
