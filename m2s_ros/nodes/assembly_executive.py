@@ -76,6 +76,9 @@ PARAMS = (
     ParamSpec("insertion_search_layers", 1, "the insertion search's centre and rings again this many times, each "
               "insertion_search_step lower: the insertion stops at its target, and one too high leaves the part above "
               "its slot (a box slat 10 mm high was refused at every level offset)", range=(0, 3), live=True),
+    ParamSpec("estimate_timeout", 600.0, "s the executive waits for a step's poses: the drawing search takes 10-160 "
+              "CPU s a step, its budget (the pose_estimator's search_budget_s, 180 s) bounds it, and a loaded 2-core "
+              "machine doubles the wall time (a box step at load 20 passed 300 s)", range=(10.0, 3600.0), live=True),
     ParamSpec("insertion_backoff", 0.01, "m the part is backed off its mate between tries of the insertion search",
               range=(0.002, 0.05), live=True),
     ParamSpec("refusal_look_backoff", 0.08, "m: before the insertion search's first try the refused part is backed "
@@ -325,7 +328,7 @@ class RosCellPort:
         req = {"image": {"path": str(image)}, "frame": f"manual_step_{step_index}",
                "components": [component(cid, pts) for cid, pts in clouds.items()], "equivalence": equivalence}
         try:
-            rep = self._json("/pose_estimator/estimate", req, timeout=300.0)  # drawing search: 5-20 s/step
+            rep = self._json("/pose_estimator/estimate", req, timeout=float(self.node.estimate_timeout))
         except JsonServiceError as e:
             raise StepFailure("estimate_failed", f"{e.code}: {e.message}") from e
         # what the estimator was asked and answered, in the run record: a step's poses can be replayed offline
@@ -856,8 +859,9 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
-        for name in ("insertion_search_step", "insertion_search_rings", "insertion_search_layers", "insertion_backoff",
-                     "in_hand_max_shift", "above_target_max_turn", "refusal_look_backoff", "in_hand_keep_shift"):
+        for name in ("estimate_timeout", "insertion_search_step", "insertion_search_rings", "insertion_search_layers",
+                     "insertion_backoff", "in_hand_max_shift", "above_target_max_turn", "refusal_look_backoff",
+                     "in_hand_keep_shift"):
             if name in values:
                 setattr(self, name, values[name])
 
