@@ -318,6 +318,37 @@ def test_a_placement_too_high_is_found_by_a_lowered_layer_of_the_search(tmp_path
             assert summary["failed"]["reason"].startswith("off_target") and len(cell.tries) == 18
 
 
+class StoppingCell(SearchingCell):
+    """Its arm stops short on the first `stops` re-insertions (pressing the part on a mate: goal not reached)."""
+
+    def __init__(self, meshes, design, place_error=None, stops=1):
+        super().__init__(meshes, design, place_error)
+        self.stops = stops
+
+    def reinsert(self, arm, body, T):
+        if self.stops > 0:
+            self.stops -= 1
+            self.tries.append(T.copy())
+            raise StepFailure("execution_failed", f"{arm} (carry): goal_not_reached: goal not reached within 2.0 s")
+        super().reinsert(arm, body, T)
+
+
+def test_a_search_try_whose_move_stops_short_is_a_blocked_offset_not_a_failed_step(tmp_path, meshes, design):
+    """A re-insertion that stops pressing on a mate counts as one more refused offset; the search goes on and finds
+    the slot. Past MAX_STOPPED_TRIES such tries in a row the step fails with the arm's reason."""
+    from m2s_ros.core.assembly.runner import MAX_STOPPED_TRIES
+
+    cell = StoppingCell(meshes, design, place_error=make_pose((0.012, 0.0, 0.0)), stops=1)
+    summary = _search_runner(tmp_path, cell, meshes, name="stop1").run()
+    assert summary["steps_done"] == 3, summary["failed"]
+    events = [json.loads(line) for line in (tmp_path / "stop1" / "events.jsonl").read_text().splitlines()]
+    assert sum(e["event"] == "search_try_stopped" for e in events) == 1
+    cell = StoppingCell(meshes, design, place_error=make_pose((0.012, 0.0, 0.0)), stops=MAX_STOPPED_TRIES + 1)
+    summary = _search_runner(tmp_path, cell, meshes, name="stopped").run()
+    assert summary["steps_done"] == 0 and summary["failed"]["reason"].startswith("execution_failed")
+    assert len(cell.tries) == MAX_STOPPED_TRIES + 1
+
+
 def test_the_insertion_search_does_not_rescue_a_turned_part_and_never_reads_the_worlds_error(tmp_path, meshes,
                                                                                              design):
     """A part turned 10 deg is not taken at any offset: off_target, nothing fastened, the arm lets go. The offsets

@@ -37,6 +37,7 @@ NOISY_ANGLE = float(np.radians(20.0))
 # a try of the insertion search that cannot be planned is skipped, not the end of the step
 PLAN_FAILURES = frozenset({"no_path", "no_ik", "no_grasp", "no_straight_path", "straight_path_in_collision",
                            "trajectory_limits"})
+MAX_STOPPED_TRIES = 3  # insertion-search tries in a row whose move stopped short (pressing) before the step fails
 
 
 class StepFailure(Exception):
@@ -605,7 +606,7 @@ class AssemblyRunner:
                 raise
             first = e
             judged = None
-        tries, found = 0, None
+        tries, found, stopped = 0, None, 0
         errors: list[list[float]] = []  # the world's error at each refusal (mm, deg): for the record only
         if judged is None:
             self.progress(k - 1, total, "search", f"step {k}: {c.id} did not go in; searching around its target")
@@ -620,8 +621,17 @@ class AssemblyRunner:
                         if e.details and e.details.get("position_error") is not None:
                             errors.append([round(1e3 * float(e.details["position_error"]), 1),
                                            round(float(np.degrees(e.details.get("angle_error") or 0.0)), 1)])
+                        stopped = 0
                         continue  # not here (or that offset cannot be reached): the next one
+                    if e.reason == "execution_failed" and "goal_not_reached" in e.message \
+                            and stopped < MAX_STOPPED_TRIES:
+                        # the arm stopped short, the part pressing on a mate (a box slat on an end panel, 40 N,
+                        # layout 110): that offset is blocked; the next try is planned from where the arm stands
+                        stopped += 1
+                        self.record.event("search_try_stopped", step=k, body=c.id, attempt=tries, message=e.message)
+                        continue
                     raise
+                stopped = 0
                 found = offset
                 break
             if found is not None:  # the step's next parts share the base's pose (and its error): tried first
