@@ -93,6 +93,24 @@ def test_other_arm_is_an_obstacle(setup):
     assert CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, motion)])).in_collision(ql)
 
 
+def test_the_other_arms_motion_blocks_between_its_samples_and_stays_a_few_geometries(setup):
+    cell, kl, kr = setup
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[:3, 3] = [0.0, 0.0, 0.25]
+    ql = kl.ik(T, cell.arms["left_arm"].home).q
+    qr = kr.ik(T, cell.arms["right_arm"].home).q
+    swing = np.array([0.7, 0, 0, 0, 0, 0])  # the right arm's base turns through qr, where the left arm's tool is
+    qa, qb = qr + swing, qr - swing
+    for q in (qa, qb):  # neither end touches the left arm
+        assert not CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, [q])])).in_collision(ql)
+    assert CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, [qa, qb])])).in_collision(ql)
+    # a timed trajectory of 500 samples is a few swept hulls, not 500 copies of the arm
+    dense = list(np.linspace(qa, qb, 500))
+    checker = CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, dense)]))
+    assert checker.in_collision(ql)
+    assert sum(o.startswith("other:") for o in checker.owner) < 80
+
+
 def test_padding_keeps_clearance_from_parts_not_from_the_table_or_itself(setup):
     cell, kl, kr = setup
     q = np.asarray(cell.arms["left_arm"].home)

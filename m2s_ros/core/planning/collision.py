@@ -233,6 +233,101 @@ def self_collision_exclusions(kin: ArmKinematics, n_samples: int = 200, seed: in
     return _EXCLUSIONS[key]
 
 
+# -- the other arm's motion as an obstacle -------------------------------------------------------------------------
+SWEEP_STEP_RAD = 0.02  # joint-space spacing the other arm's motion is sampled at before it is swept
+SWEEP_CHUNK_M = 0.08  # a swept hull spans at most this much of a point's travel: close to the true sweep
+ARM_LINKS = ("link_base", "link1", "link2", "link3", "link4", "link5", "link6")
+
+
+def swept_hulls(vertex_paths: np.ndarray, chunk: float = SWEEP_CHUNK_M) -> list[np.ndarray]:
+    """Point sets whose convex hulls cover a rigid piece's motion: `vertex_paths` (K, N, 3) holds its N hull vertices
+    at K configurations in order; consecutive configurations are grouped while no vertex travels more than `chunk`
+    from the group's first, and neighbouring groups share a configuration, so the hulls leave no gap."""
+    K = len(vertex_paths)
+    out: list[np.ndarray] = []
+    start = 0
+    while True:
+        end = start + 1
+        while end < K and np.max(np.linalg.norm(vertex_paths[end] - vertex_paths[start], axis=1)) <= chunk:
+            end += 1
+        # [start, end) moved at most `chunk`; include `end` itself to bridge to the next group
+        stop = min(end, K - 1)
+        out.append(vertex_paths[start:stop + 1].reshape(-1, 3))
+        if stop >= K - 1:
+            return out
+        start = stop
+
+
+@functools.lru_cache(maxsize=8)
+def _link_hull_vertices(kin: ArmKinematics) -> tuple[tuple[str, int, np.ndarray], ...]:
+    """(link, parent joint, hull vertices in the joint frame) per link: its V-HACD pieces merged into one hull."""
+    from scipy.spatial import ConvexHull
+
+    by_link: dict[str, list] = {}
+    for p in robot_pieces(kin):
+        by_link.setdefault(p.link, []).append(p)
+    hand = [ps for link, ps in by_link.items() if link not in ARM_LINKS]
+    out = []
+    for link, ps in [(k, v) for k, v in by_link.items() if k in ARM_LINKS]:
+        pts = np.vstack([transform_points(x.placement, x.vertices) for x in ps])
+        out.append((link, ps[0].parent_joint, _kdop_vertices(pts[ConvexHull(pts).vertices])))
+    if hand:  # the gripper's links as one piece on joint6, covering its fingers open and closed
+        j6 = kin.model.getJointId("joint6")
+        sets = []
+        for grip in (kin.limits.gripper_open, kin.limits.gripper_closed):
+            pin.forwardKinematics(kin.model, kin.data, kin.full_q(np.zeros(len(kin.lower)), grip))
+            T6inv = np.linalg.inv(kin.data.oMi[j6].homogeneous)
+            sets += [transform_points(T6inv @ kin.data.oMi[x.parent_joint].homogeneous @ x.placement, x.vertices)
+                     for ps in hand for x in ps]
+        pts = np.vstack(sets)
+        out.append(("hand", j6, _kdop_vertices(pts[ConvexHull(pts).vertices])))
+    return tuple(out)
+
+
+def _kdop_vertices(pts: np.ndarray) -> np.ndarray:
+    """Corners of the 26-DOP around `pts`: a convex polytope that contains them with a few dozen corners, where a
+    link's own hull has hundreds (sweeping those costs ~10 ms a hull)."""
+    from scipy.spatial import HalfspaceIntersection
+
+    axes = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)],
+                    float)
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    offsets = (pts @ axes.T).max(axis=0)
+    hs = HalfspaceIntersection(np.hstack([axes, -offsets[:, None]]), pts.mean(axis=0))
+    return np.unique(np.round(hs.intersections, 9), axis=0)
+
+
+def other_arm_sweep(oa: OtherArm) -> list[tuple[str, str, np.ndarray]]:
+    """(name, owner tag, world points) whose convex hulls cover the other arm (and what it holds) over its
+    configurations, densified to `SWEEP_STEP_RAD` first, so a motion given by its corners is covered between them."""
+    from m2s_ros.core.planning.rrt import densify
+
+    qs = np.asarray(oa.configurations, float).reshape(-1, len(oa.kin.lower))
+    if len(qs) > 1:
+        qs = densify(qs, SWEEP_STEP_RAD)
+    links = _link_hull_vertices(oa.kin)
+    paths: dict[str, list[np.ndarray]] = {link: [] for link, _, _ in links}
+    held_sets = []
+    if oa.held is not None:
+        b = oa.held.body
+        held_sets = [np.asarray(b.points, float)] if b.points is not None else b.vertex_sets()
+        held_sets = [_kdop_vertices(vs) for vs in held_sets if len(vs) > 3]
+    held_paths: list[list[np.ndarray]] = [[] for _ in held_sets]
+    for q in qs:
+        pin.forwardKinematics(oa.kin.model, oa.kin.data, oa.kin.full_q(q, oa.gripper))
+        for link, joint, verts in links:
+            paths[link].append(transform_points(oa.kin.data.oMi[joint].homogeneous, verts))
+        if held_sets:
+            T = oa.kin.fk(q) @ oa.held.T_tool_body
+            for acc, vs in zip(held_paths, held_sets):
+                acc.append(transform_points(T, vs))
+    out = [(f"other_{link}", link, pts) for link, _, _ in links for pts in swept_hulls(np.asarray(paths[link]))]
+    out += [("other_held", "held", pts) for acc in held_paths for pts in swept_hulls(np.asarray(acc))]
+    # a 26-DOP of each swept set: a few dozen corners (a link's sweep has hundreds of hull vertices, and coal's hull
+    # of them costs ~10 ms each)
+    return [(n, o, _kdop_vertices(pts)) for n, o, pts in out]
+
+
 # -- the coal checker -----------------------------------------------------------------------------------------------
 class CoalChecker:
     """Pinocchio + coal collision check of one arm; built once per scene, then `in_collision(q)` per configuration.
@@ -281,22 +376,10 @@ class CoalChecker:
             for g in b.coal_geometries():
                 add(f"body_{b.id}", f"body:{b.id}", universe, frame0, b.T_world_body, g)
         for oa in scene.other_arms:
-            # The other arm is a static obstacle here: one hull per link (its V-HACD pieces merged) keeps the broad
-            # phase small; slightly conservative.
-            by_link: dict[str, list] = {}
-            for p in robot_pieces(oa.kin):
-                by_link.setdefault(p.link, []).append(p)
-            merged = [(ps[0], convex_from_points(np.vstack([transform_points(x.placement, x.vertices) for x in ps])))
-                      for ps in by_link.values()]
-            for q in oa.configurations:
-                pin.forwardKinematics(oa.kin.model, oa.kin.data, oa.kin.full_q(q, oa.gripper))
-                for p, hull in merged:
-                    T = oa.kin.data.oMi[p.parent_joint].homogeneous
-                    add(f"other_{p.link}", f"other:{oa.kin.name}", universe, frame0, T, hull)
-                if oa.held is not None:
-                    T_tool = oa.kin.fk(q)
-                    for g in oa.held.body.coal_geometries():
-                        add("other_held", f"other:{oa.kin.name}", universe, frame0, T_tool @ oa.held.T_tool_body, g)
+            # The other arm is a static obstacle here: its motion as swept hulls (`swept_hulls`), each link's V-HACD
+            # pieces merged into one hull, so a long motion adds a few geometries, not one set per trajectory sample.
+            for name, owner_tag, verts in other_arm_sweep(oa):
+                add(name, f"other:{oa.kin.name}", universe, frame0, np.eye(4), convex_from_points(verts))
         # Collision pairs: only the moving geometry (arm, held part) against the rest and against each other.
         held_id = scene.held.body.id if scene.held is not None else None
         memo: dict[tuple[str, str], bool] = {}

@@ -5,7 +5,8 @@ straight approach to the grasp -> (gripper closes) -> straight lift, with the pa
 A place: RRT-Connect carrying the part to a pre-place pose `preplace_distance` back along the insertion direction ->
 straight insertion in which the held part may touch its mating parts (and the table when it rests on it) ->
 (gripper opens) -> straight retreat. Each arm plans with the other arm as an obstacle: at its current state, or along
-its registered planned motion (every waypoint of it: a conservative swept volume), so two motions may run at once.
+its registered planned motion (swept hulls of each link over it, `collision.other_arm_sweep`), so two motions may run
+at once.
 
 Failures come back as a result with `reason` (no_grasp, no_ik, start_in_collision, goal_in_collision, timeout,
 no_straight_path, trajectory_limits, ...) and a message, never as an exception.
