@@ -118,6 +118,10 @@ def test_a_killed_simulator_comes_back_with_its_world(tmp_path):
             {"id": "a", "mesh": str(box), "pose": pose_to_json(make_pose([0.0, 0.1, 0.0155]))},
             {"id": "b", "mesh": str(box), "pose": pose_to_json(make_pose([0.0, 0.1, 0.3]))}]}, timeout=60)
         cell.call_json("/sim/fasten", {"part": "b", "to": "a"}, timeout=20)
+        # the design after that fastening: b sits on a (b is now 27 cm above it)
+        cell.call_json("/sim/set_design", {"parts": [
+            {"id": "a", "mesh": str(box)}, {"id": "b", "mesh": str(box), "pose": pose_to_json(make_pose([0, 0, 0.03]))}],
+            "connections": [["a", "b"]]}, timeout=60)
         time.sleep(1.5)  # the world is saved every 0.25 s
         assert (tmp_path / "cell" / "cell_sim.world.json").exists()
         cell.kill_and_wait("cell_sim", 120)
@@ -125,3 +129,7 @@ def test_a_killed_simulator_comes_back_with_its_world(tmp_path):
         assert sorted(st["parts"]) == ["a", "b"]
         reply = cell.call_json("/sim/fasten", {"part": "b", "to": "a"}, timeout=20, check=False)
         assert not reply["ok"] and "already joined" in reply["error"]["message"]  # still joined: refused
+        # the restarted simulator still judges by the design: b, 27 cm off its place on a, is not fastened
+        cell.call_json("/sim/unfasten", {"part": "b", "to": "a"}, timeout=20)
+        reply = cell.call_json("/sim/fasten", {"part": "b", "to": "a"}, timeout=20, check=False)
+        assert not reply["ok"] and reply["error"]["code"] == "off_target", reply

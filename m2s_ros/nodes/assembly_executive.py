@@ -642,13 +642,14 @@ class RosCellPort:
         if part is None:
             raise StepFailure("part_dropped", f"{arm} is not holding {body.id}")
         other = self._sim_id(to.id)
-        try:
-            rep = self._json("/sim/fasten", {"part": part, "to": other}, timeout=10.0)
-        except JsonServiceError as e:
-            if e.code == "off_target":
-                raise StepFailure("off_target", e.message, details={
-                    "judge": "world", "sim_part": part, "sim_to": other, **off_target_details(e.message)}) from e
-            raise StepFailure("fasten_failed", e.message) from e
+        rep = self._fasten_judged(part, other)
+        if not rep.get("design"):
+            # fastened unjudged: a simulator restarted without the item's design. Undone, the design sent again,
+            # and judged; a step is never done on a fastening the world did not judge
+            self.record.event("design_resent", part=part, to=other)
+            self._json("/sim/unfasten", {"part": part, "to": other}, timeout=10.0)
+            self.node._set_design(self.prepared, self.record)
+            rep = self._fasten_judged(part, other)
         self.fastened.append([part, other])
         self.sim_ids[body.id] = part
         design = rep.get("design") or {}
@@ -668,6 +669,15 @@ class RosCellPort:
             out["base_part_pose"] = identity.pose_as_part(pose_from_json(rep["to_pose"]), identity.part_of(other), q,
                                                           meshes)
         return out
+
+    def _fasten_judged(self, part: str, other: str) -> dict[str, Any]:
+        try:
+            return self._json("/sim/fasten", {"part": part, "to": other}, timeout=10.0)
+        except JsonServiceError as e:
+            if e.code == "off_target":
+                raise StepFailure("off_target", e.message, details={
+                    "judge": "world", "sim_part": part, "sim_to": other, **off_target_details(e.message)}) from e
+            raise StepFailure("fasten_failed", e.message) from e
 
     def release(self, arm: str) -> None:
         self._gripper(arm, False)

@@ -147,9 +147,20 @@ class CellSimNode(M2SNode):
         run_dir = os.environ.get("M2S_CELL_RUN_DIR")
         return Path(run_dir) / "cell_sim.world.json" if run_dir else None
 
+    def _design_file(self) -> Path | None:
+        """Where the item's design is kept beside the world state: a restarted simulator judges as before."""
+        return self.state_file.with_name(self.state_file.stem + ".design.json") if self.state_file else None
+
     def _restore_world(self) -> None:
         from m2s_ros.core.sim.persist import load_state, restore_world
 
+        design = load_state(self._design_file()) if self.state_file is not None else None
+        if design and design.get("parts"):
+            try:
+                self._srv_set_design(design)
+                self.get_logger().warning(f"restored the design of {len(design['parts'])} parts")
+            except Exception as e:  # noqa: BLE001 - a design that no longer loads: the executive sends it again
+                self.get_logger().error(f"design not restored: {type(e).__name__}: {e}")
         state = load_state(self.state_file) if self.state_file is not None else None
         if not state:
             return
@@ -423,6 +434,8 @@ class CellSimNode(M2SNode):
         if not req["parts"]:
             with self.lock:
                 self.world.set_design(None)
+            if self._design_file() is not None:
+                self._design_file().unlink(missing_ok=True)
             return {"parts": 0}
         for k, p in enumerate(req["parts"]):
             p["mesh"] = str(self.guard.check_read(p["mesh"], what=f"parts[{k}].mesh"))
@@ -442,6 +455,10 @@ class CellSimNode(M2SNode):
             raise JsonServiceError("bad_request", str(e).strip("'\"")) from e
         with self.lock:
             self.world.set_design(design, capture)
+        if self._design_file() is not None:  # crash-only: a restart must not fasten unjudged
+            from m2s_ros.core.sim.persist import save_state
+
+            save_state(self._design_file(), req)
         return {"parts": len(design.parts), "capture": capture.to_json(),
                 "symmetries": {pid: len(d.symmetries) for pid, d in design.parts.items()}}
 

@@ -1,8 +1,9 @@
 """The simulated world as a JSON state (parts, fastenings, arm joints, grippers) and back. ROS-free.
 
 cell_sim writes it to a state file while it runs and loads it when it starts, so a simulator killed mid-job comes
-back with the world the job left (crash-only). The item's design is not part of it: the executive sends it again at
-every `/assemble`.
+back with the world the job left (crash-only). The item's design is kept beside it (cell_sim's `.design.json`), so a
+simulator restarted mid-step judges the next insertion as the killed one would; the executive also sends it at every
+`/assemble`.
 """
 from __future__ import annotations
 
