@@ -41,3 +41,20 @@ def test_reply_classes():
     assert _classify(json.dumps({"ok": False, "error": {"code": "internal", "message": "x"}}))[0] == "unclear"
     assert _classify(json.dumps({"ok": False}))[0] == "unclear"
     assert _classify("not json")[0] == "unclear" and _classify(None)[0] == "unclear"
+
+
+def test_a_step_done_twice_over_a_faults_runs_is_counted_as_redone(tmp_path):
+    from m2s_ros.evaluation.robustness_bench import redone_steps
+
+    def run(name: str, done: list[int]) -> str:
+        d = tmp_path / name
+        d.mkdir()
+        lines = [{"event": "step_end", "index": k, "status": "done"} for k in done]
+        lines.insert(0, {"event": "step_end", "index": 2, "status": "failed"})
+        (d / "events.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n{not json\n")
+        return str(d)
+
+    first, resumed, fresh = run("a", [1]), run("b", [2]), run("c", [1, 2])
+    assert redone_steps([first, first, None]) == []  # one run, resumed: nothing twice
+    assert redone_steps([first, resumed]) == []
+    assert redone_steps([first, fresh]) == [1]  # a fresh run after a fault built step 1 again

@@ -3,6 +3,7 @@ set at run time survives a kill -9 of the node (the orchestrator restarts it wit
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -10,20 +11,39 @@ import pytest
 DOMAIN = 66  # not 62: test_faults_nodes (same run) leaves its services in the DDS graph for a while
 
 
-def test_a_new_run_has_state_before_the_first_motion(tmp_path):
+def test_a_new_run_has_state_before_the_first_motion_and_a_failed_one_is_continued(tmp_path, monkeypatch):
     pytest.importorskip("rclpy")
+    from m2s_ros.core.assembly.job import Job
     from m2s_ros.nodes.assembly_executive import AssemblyExecutive
 
-    fake = SimpleNamespace(run_root=tmp_path)
-    job = SimpleNamespace(name="j")
+    monkeypatch.setenv("M2S_CELL_RUN_DIR", str(tmp_path / "cell"))
+    fake = SimpleNamespace(run_root=tmp_path, resume_failed=True)
+    job = Job(name="j", item="generated:demo_stool")
     rec, resumed = AssemblyExecutive._record_for(fake, job)
-    assert not resumed and rec.load_state() == {"done_steps": [], "complete": False, "ended": False, "job": "j"}
+    assert not resumed and rec.load_state() == {"done_steps": [], "complete": False, "ended": False, "job": "j",
+                                                "job_key": job.key(), "cell": str(tmp_path / "cell")}
     # killed now (nothing done, nothing ended): the next /assemble resumes this run
     rec2, resumed2 = AssemblyExecutive._record_for(fake, job)
     assert resumed2 and rec2.root == rec.root
-    rec.save_state({**rec.load_state(), "ended": True})  # a run that returned is not resumed
+    # ended failed (a fault cost a step): the same job in the same bring-up goes on from the world as it is
+    rec.save_state({**rec.load_state(), "done_steps": [5], "ended": True})
     rec3, resumed3 = AssemblyExecutive._record_for(fake, job)
-    assert not resumed3
+    assert resumed3 and rec3.root == rec.root
+    # ... but not another job under the same name, another bring-up, or with resume_failed off
+    other = Job(name="j", item="generated:demo_stool", layout_seed=7)
+    assert other.key() != job.key()
+    assert not AssemblyExecutive._record_for(fake, other)[1]
+    for env, resume in ((str(tmp_path / "cell2"), True), (str(tmp_path / "cell"), False)):
+        Path(tmp_path / "j" / "current.txt").write_text(str(rec.root))
+        monkeypatch.setenv("M2S_CELL_RUN_DIR", env)
+        fake.resume_failed = resume
+        assert not AssemblyExecutive._record_for(fake, job)[1]
+    # a finished run is never resumed
+    monkeypatch.setenv("M2S_CELL_RUN_DIR", str(tmp_path / "cell"))
+    fake.resume_failed = True
+    Path(tmp_path / "j" / "current.txt").write_text(str(rec.root))
+    rec.save_state({**rec.load_state(), "complete": True})
+    assert not AssemblyExecutive._record_for(fake, job)[1]
 
 
 class _Planner:

@@ -14,7 +14,8 @@ trajectories on the arms' joint_trajectory topics, and counts:
 
 `--faults NODES` also runs a `--job` assembly (stool_gt) per node and point (before the first motion, mid-step,
 between steps), kills the node with SIGKILL there and reports {node, at, restarted_s, resumed, steps_done,
-steps_total} per fault under `faults`. `--restarts N` kills each of `--nodes` in an idle cell, N rounds, and reports
+steps_total, attempts, same_run, redone, matches_design} per fault under `faults` (attempts: the /assemble calls
+until the job ended, at most 3; redone: steps done twice, which a fault must never cost). `--restarts N` kills each of `--nodes` in an idle cell, N rounds, and reports
 {node, respawned_s, back_s, standby} under `restarts` (back: its health answers the orchestrator again; standby: its
 warm spare took over; `--no-standby`: the cell runs without spares).
 
@@ -468,6 +469,23 @@ FAULT_POINTS = {
 }
 
 
+def redone_steps(run_dirs: list[str | None]) -> list[int]:
+    """Steps done more than once over these run folders (events.jsonl): a fault must never cost a fastened step."""
+    done: Counter = Counter()
+    for d in {r for r in run_dirs if r}:
+        events = Path(d) / "events.jsonl"
+        if not events.exists():
+            continue
+        for line in events.read_text().splitlines():
+            try:
+                e = json.loads(line)
+            except ValueError:
+                continue
+            if e.get("event") == "step_end" and e.get("status") == "done":
+                done[int(e.get("index", 0))] += 1
+    return sorted(k for k, n in done.items() if n > 1)
+
+
 def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], timeout: float = 600.0) -> list[dict]:
     """For each (node, point): /assemble the job, kill -9 the node when the executive reports that point, time its
     restart, then /assemble again until the job ends (a killed executive resumes its run). One cell for all."""
@@ -525,13 +543,20 @@ def run_faults(domain_id: int, job: str, kill: list[str], points: list[str], tim
                         rec["restarted_s"] = round(time.monotonic() - t_kill, 2)
                 if name != "assembly_executive":
                     th.join(timeout)  # the run goes on (or fails a step) with the node back
-                # an /assemble that failed outright (no step count) is tried again as a failed step is
-                if name == "assembly_executive" or "steps_total" not in result \
-                        or result.get("steps_done") != result.get("steps_total"):
-                    result = assemble()  # a killed executive resumes; a failed run is tried once more
+                # until the job ends: a killed executive resumes its run, and a run a fault cost a step is
+                # continued by the next /assemble from the world as it is (twice at most)
+                runs = [result.get("run_dir")]
+                attempts = 1
+                while attempts < 3 and ("steps_total" not in result
+                                        or result.get("steps_done") != result.get("steps_total")):
+                    result = assemble()
+                    attempts += 1
+                    runs.append(result.get("run_dir"))
                 rec.update(resumed=bool(result.get("resumed")), steps_done=int(result.get("steps_done") or 0),
                            steps_total=int(result.get("steps_total") or 0), fault_hit=hit,
-                           failed=result.get("failed"), run_dir=result.get("run_dir"))
+                           failed=result.get("failed"), matches_design=result.get("matches_design"),
+                           run_dir=result.get("run_dir"), attempts=attempts,
+                           same_run=len({r for r in runs if r}) <= 1, redone=redone_steps(runs))
                 log.info("fault %s", rec)
                 out.append(rec)
     return out
@@ -624,6 +649,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{k:<18} {r[k]}")
         for s, c in r.get("per_service", {}).items():
             print(f"  {s:<32} {c}")
+        for x in r.get("faults", []):
+            print(f"  fault {x['node']:<20} {x['at']:<20} restarted {x['restarted_s']} s, "
+                  f"{x['steps_done']}/{x['steps_total']} steps in {x.get('attempts')} /assemble, "
+                  f"resumed {x['resumed']}, same run {x.get('same_run')}, redone {x.get('redone')}, "
+                  f"as designed {x.get('matches_design')}"
+                  + (f" ({x['failed']})" if x.get("failed") else ""))
         for x in r.get("restarts", []):
             print(f"  restart {x['node']:<22} respawned {x['respawned_s']:5.2f} s, back {x['back_s']:5.2f} s"
                   + (" (standby)" if x.get("standby") else ""))

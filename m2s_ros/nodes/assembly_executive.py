@@ -47,6 +47,9 @@ PARAMS = (
               "/assemble", live=True),
     ParamSpec("run_root", "", "folder of the run records (empty: runs/jobs in the repository); applies from the "
               "next /assemble", live=True),
+    ParamSpec("resume_failed", True, "a run that ended failed in this bring-up of the cell is continued by the next "
+              "/assemble of the same job, from the world as it is (parts seen again, fastened steps kept); false: "
+              "the next /assemble starts afresh (on the simulator, a new table)", live=True),
     ParamSpec("cell_backend", "sim", "sim: the simulator judges insertions; anything else (hardware): an operator "
               "confirms each one on /assembly/confirm"),
     ParamSpec("guarded_insertion", False, "execute insertions guarded (the driver stops where the part meets "
@@ -869,6 +872,8 @@ class AssemblyExecutive(M2SNode):
             self.guarded_insertion = bool(values["guarded_insertion"])
         if "look_in_hand" in values:
             self.look_in_hand = bool(values["look_in_hand"])
+        if "resume_failed" in values:
+            self.resume_failed = bool(values["resume_failed"])
         for name in ("estimate_timeout", "insertion_search_step", "insertion_search_rings", "insertion_search_layers",
                      "insertion_backoff", "in_hand_max_shift", "above_target_max_turn", "refusal_look_backoff",
                      "in_hand_keep_shift"):
@@ -917,19 +922,32 @@ class AssemblyExecutive(M2SNode):
 
     # -- the job ---------------------------------------------------------------------------------------------------------
     def _record_for(self, job: Job) -> tuple[RunRecord, bool]:
-        """The run of this job that a crash cut short (resume), or a new run folder. A run that ended, done or
-        failed with its reason, is not resumed: the next `/assemble` starts afresh."""
+        """The run of this job to go on with (resume), or a new run folder. Resumed: a run a crash cut short, and
+        (resume_failed) one that ended failed in this bring-up of the cell, for the same job: after a fault the next
+        /assemble works from the world as it is and keeps what was fastened. A finished run is never resumed."""
         root = self.run_root / job.name
         current = root / "current.txt"
+        key, cell = job.key(), os.environ.get("M2S_CELL_RUN_DIR", "")
         if current.exists():
             rec = RunRecord(Path(current.read_text().strip()))
             state = rec.load_state()
-            if state and not state.get("complete") and not state.get("ended"):
-                return rec, True
-        rec = RunRecord(root / time.strftime("%Y%m%d-%H%M%S"))
+            if state and not state.get("complete"):
+                if not state.get("ended"):
+                    return rec, True
+                if getattr(self, "resume_failed", True) and cell and state.get("cell") == cell \
+                        and state.get("job_key") == key:
+                    return rec, True
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        folder = root / stamp
+        for n in range(2, 1000):  # two runs in one second get two folders
+            if not folder.exists():
+                break
+            folder = root / f"{stamp}-{n}"
+        rec = RunRecord(folder)
         root.mkdir(parents=True, exist_ok=True)
         # saved before the first motion: a crash from here on (mid-step 1 included) resumes this run
-        rec.save_state({"done_steps": [], "complete": False, "ended": False, "job": job.name})
+        rec.save_state({"done_steps": [], "complete": False, "ended": False, "job": job.name, "job_key": key,
+                        "cell": cell})
         current.write_text(str(rec.root))
         return rec, False
 

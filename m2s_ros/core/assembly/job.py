@@ -84,6 +84,15 @@ class Job:
             raise ValueError(f"{path}: no 'job' mapping")
         return Job.from_dict(data["job"], source=str(path), default_name=None if need_name else path.stem)
 
+    def key(self) -> str:
+        """What the job asks for, as a short hash: a failed run is continued only by the same job."""
+        import dataclasses
+        import hashlib
+        import json
+
+        fields = {k: v for k, v in dataclasses.asdict(self).items() if k != "source"}
+        return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
     def plan_request(self) -> dict[str, Any]:
         """What `/manual_planner/plan` needs from this job beyond the item: its planner backend and the `vlm:`
         settings it names."""

@@ -157,6 +157,7 @@ class AssemblyRunner:
         self.steps = [StepSpec(i + 1, int(s["id"]), [sorted(int(p) for p in c) for c in s["children"]])
                       for i, s in enumerate(graph["steps"])]
         state = record.load_state()
+        self._state_keys = {k: v for k, v in state.items() if k in ("job", "job_key", "cell")}
         self.done: list[int] = [int(s) for s in state.get("done_steps", [])]
         if state.get("bodies"):
             self.bodies = {b["id"]: Body.from_json(b) for b in state["bodies"]}
@@ -178,6 +179,7 @@ class AssemblyRunner:
     # -- bookkeeping ------------------------------------------------------------------------------------------
     def _save(self) -> None:
         self.record.save_state({
+            **self._state_keys,  # what the executive keeps there (the job's key, the cell's bring-up)
             "done_steps": self.done, "bodies": [b.to_json() for b in self.bodies.values()],
             "fixed": sorted(self.fixed), "results": self.results,
             "complete": len(self.done) == len(self.steps),
@@ -730,7 +732,9 @@ class AssemblyRunner:
             if step.step_id in self.done:
                 continue
             t0 = time.monotonic()
-            self._step_design = []
+            # a step resumed after a failure keeps the judgements of the parts it had fastened
+            prev = next((r for r in self.results if r.get("index") == step.index), {})
+            self._step_design = [d for d in prev.get("design", []) if d.get("matches") is True]
             try:
                 self._check_cancel()
                 self.run_step(step, total)
