@@ -19,7 +19,7 @@ class _Cell:
         self.grasp = make_pose((0.0, 0.2, 0.05))
 
     def client(self, service: str):
-        def call(payload, timeout=0.0, resend_s=None):
+        def call(payload, timeout=0.0, resend_s=None, abort=None):
             if service == "/motion_planner/plan_pick":
                 return {"ok": True, "object_in_tool": {"part": "p3"}, "held_pose": pose_to_json(np.eye(4)),
                         "grasp": {"pose": pose_to_json(self.grasp), "kind": "stick_top"}}

@@ -56,7 +56,7 @@ class _Planner:
         self.pid, self.scene_id = self.pid + 1, ""
 
     def client(self, service: str):
-        def call(payload, timeout=0.0, resend_s=None):
+        def call(payload, timeout=0.0, resend_s=None, abort=None):
             self.calls.append(service)
             if service.endswith("set_scene"):
                 self.scenes.append(payload)
@@ -153,3 +153,29 @@ def test_a_killed_simulator_comes_back_with_its_world(tmp_path):
         cell.call_json("/sim/unfasten", {"part": "b", "to": "a"}, timeout=20)
         reply = cell.call_json("/sim/fasten", {"part": "b", "to": "a"}, timeout=20, check=False)
         assert not reply["ok"] and reply["error"]["code"] == "off_target", reply
+
+
+def test_a_wait_on_a_node_learns_from_the_orchestrator_that_it_died_or_restarted(tmp_path, monkeypatch):
+    pytest.importorskip("rclpy")
+    import json
+
+    from m2s_ros.nodes.assembly_executive import AssemblyExecutive
+
+    health = tmp_path / "health.json"
+
+    def write(alive: bool, pid: int) -> None:
+        health.write_text(json.dumps({"nodes": {"left_arm_driver": {"alive": alive, "pid": pid}}}))
+
+    monkeypatch.delenv("M2S_CELL_RUN_DIR", raising=False)
+    assert AssemblyExecutive.death_watch(None, "left_arm_driver")() is None  # unsupervised: never fires
+    monkeypatch.setenv("M2S_CELL_RUN_DIR", str(tmp_path))
+    write(True, 10)
+    lost = AssemblyExecutive.death_watch(None, "left_arm_driver")
+    assert lost() is None
+    health.write_text("{half a fi")  # the orchestrator mid-write: no verdict
+    assert lost() is None
+    write(False, 10)
+    assert "died" in lost()
+    write(True, 11)
+    assert "restarted (pid 10 -> 11)" in lost()
+    assert AssemblyExecutive.death_watch(None, "no_such_node")() is None

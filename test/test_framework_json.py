@@ -225,6 +225,22 @@ def test_a_resent_request_to_a_slow_server_is_answered_once_from_its_first_copy(
     assert c.call(_traj(1), timeout=10.0, resend_s=0.5)["answer"] == 2 and node.asked == 2
 
 
+def test_a_wait_on_a_server_that_died_with_the_request_ends_server_lost(echo) -> None:
+    """A motion is never sent twice; when its server is known dead, the wait ends at once, not at its timeout."""
+    node, client = echo
+    from m2s_ros.ros.framework import JsonClient
+
+    c = JsonClient(client.node, "/echo_test/first_is_late", None)
+    node.asked = 0
+    t0 = time.monotonic()
+    with pytest.raises(JsonServiceError) as e:
+        c.call(_traj(1), timeout=30.0, abort=lambda: "echo died" if time.monotonic() - t0 > 0.5 else None)
+    assert e.value.code == "server_lost" and "echo died" in e.value.message and time.monotonic() - t0 < 2.9
+    time.sleep(3.0)
+    node.asked = 1  # the late one is done: the next is answered at once, and an abort that never fires is no delay
+    assert c.call(_traj(1), timeout=5.0, abort=lambda: None)["answer"] == 2
+
+
 def test_the_request_key_is_taken_off_before_the_schema_and_one_reply_kept_per_key() -> None:
     from m2s_ros.ros.framework import REQUEST_KEY, _Replies, take_request_key
 

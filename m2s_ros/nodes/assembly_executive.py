@@ -131,10 +131,14 @@ class RosCellPort:
         self._scene: tuple[str | None, dict[str, Any]] | None = None  # (planner's scene_id, the scene last set)
 
     # -- helpers --------------------------------------------------------------------------------------------------
-    def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
+    def _json(self, service: str, payload: dict[str, Any], timeout: float = 30.0, served_by: str | None = None
+              ) -> dict[str, Any]:
+        """`served_by`: the node serving a request that must not be sent twice (a motion): when the orchestrator
+        sees it die or restart meanwhile, the wait ends (`server_lost`) instead of running out its timeout."""
         client = self.node.json_client_cached(service)
         resends = client.resends
-        rep = client.call(payload, timeout=timeout, resend_s=RESEND_S.get(service))
+        rep = client.call(payload, timeout=timeout, resend_s=RESEND_S.get(service),
+                          abort=self.node.death_watch(served_by) if served_by else None)
         if client.resends > resends:  # unanswered (its node was killed or slow): answered after being sent again
             self.record.event("request_resent", service=service, times=client.resends - resends)
         if service.startswith("/motion_planner/plan_") and self._scene is not None \
@@ -187,7 +191,7 @@ class RosCellPort:
         if guarded:
             req["guarded"] = True
         try:
-            return self._json(f"/{arm}/execute", req, timeout=120.0)
+            return self._json(f"/{arm}/execute", req, timeout=120.0, served_by=f"{arm}_driver")
         except JsonServiceError as e:
             if self.node.cancel_requested():
                 raise Cancelled() from e
@@ -811,6 +815,33 @@ class AssemblyExecutive(M2SNode):
             if not h.get("healthy", True):
                 self.get_logger().error(f"cell unhealthy: the orchestrator gave up on {h.get('gave_up')}")
             self._publish_status(dict(self._last_status))
+
+    def death_watch(self, node: str) -> Any:
+        """A check for a wait on `node`: what the orchestrator's health.json says happened to it since now (died,
+        or restarted under a new pid), or None; never fires in a cell without an orchestrator."""
+        d = os.environ.get("M2S_CELL_RUN_DIR")
+
+        def read() -> dict[str, Any] | None:
+            try:
+                return json.loads((Path(d) / "health.json").read_text())["nodes"][node]
+            except (OSError, ValueError, KeyError, TypeError):
+                return None
+
+        first = read() if d else None
+        if first is None:
+            return lambda: None
+
+        def lost() -> str | None:
+            now = read()
+            if now is None:
+                return None
+            if not now.get("alive", True):
+                return f"{node} died (pid {first.get('pid')})"
+            if now.get("pid") != first.get("pid"):
+                return f"{node} restarted (pid {first.get('pid')} -> {now.get('pid')})"
+            return None
+
+        return lost
 
     def publish_targets(self, targets: dict[str, np.ndarray]) -> None:
         self.pub_targets.publish(pose_array("world", list(targets.values()), self.get_clock().now().to_msg()))

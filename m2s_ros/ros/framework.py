@@ -108,11 +108,12 @@ def call_blocking(client: Any, name: str, request: Any, timeout: float, wait_s: 
     return await_reply(client, name, request, timeout, resend_s)[0]
 
 
-def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: float | None = None
-                ) -> tuple[Any, int]:
+def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: float | None = None,
+                abort: Callable[[], str | None] | None = None) -> tuple[Any, int]:
     """(response, requests sent): send `request`, and again each `resend_s` without an answer (a request in
     flight when its server was killed is lost with it, as is one sent before discovery noticed the death; the
-    restarted server answers the next), until `timeout`; the first answer is taken."""
+    restarted server answers the next), until `timeout`; the first answer is taken. `abort`, asked about once a
+    second, says why no answer will come (its server died with the request): the wait ends `server_lost`."""
     done = threading.Event()
     futures = []
 
@@ -129,10 +130,15 @@ def await_reply(client: Any, name: str, request: Any, timeout: float, resend_s: 
     t_send = time.monotonic()
     while True:
         wait = min(t_end, t_send + (resend_s or timeout)) - time.monotonic()
-        done.wait(max(0.0, wait))
+        done.wait(max(0.0, min(wait, 1.0) if abort else wait))
         done.clear()
         if any(answered(f) for f in futures):
             break
+        lost = abort() if abort else None
+        if lost:
+            for f in futures:
+                client.remove_pending_request(f)
+            raise JsonServiceError("server_lost", f"{name}: {lost}; the request was lost with it")
         now = time.monotonic()
         if now >= t_end:
             for f in futures:
@@ -217,7 +223,8 @@ class JsonClient:
         self.name = name
         self.resends = 0  # requests sent again for want of an answer (see call)
 
-    def call(self, payload: dict[str, Any], timeout: float = 10.0, resend_s: float | None = None) -> dict[str, Any]:
+    def call(self, payload: dict[str, Any], timeout: float = 10.0, resend_s: float | None = None,
+             abort: Callable[[], str | None] | None = None) -> dict[str, Any]:
         """One request; the reply's JSON. With `resend_s` (idempotent requests only) the request is sent again each
         `resend_s` without an answer, until `timeout`: a request in flight when its server was killed is lost with it,
         and so is one sent before discovery has noticed the death; the restarted server answers the next one."""
@@ -227,7 +234,7 @@ class JsonClient:
         # a resent request carries one key (REQUEST_KEY): a live server that is only slow answers its copies from
         # the first one's reply instead of doing the work again (a queue of copies once held a planner for 20 s)
         req.load_namespace = dumps({REQUEST_KEY: uuid.uuid4().hex, **payload} if resend_s else payload)
-        res, sent = await_reply(self._client, self.name, req, timeout, resend_s)
+        res, sent = await_reply(self._client, self.name, req, timeout, resend_s, abort)
         self.resends += sent - 1
         if res is None:
             raise JsonServiceError("no_response", f"{self.name} returned no response")

@@ -483,6 +483,7 @@ class Orchestrator:
                     delay = self.backoff_s * (2 ** recent)
                     n.next_restart = now + delay
                     self._event("died", node=n.name, code=n.proc.returncode, restart_in_s=round(delay, 2))
+                    self._write_cell_json()  # a caller waiting on it learns its request is lost
                 elif now >= n.next_restart:
                     n.restarts += 1
                     n.restart_times.append(now)
