@@ -494,3 +494,31 @@ def test_a_fastened_part_detected_slid_is_kept_only_when_the_image_prefers_where
             r.run_step(r.steps[0], 3)
         assert e.value.reason == "verify_failed" and "the image prefers that" in e.value.message
     assert cell.compared and all(n == 2 for n in cell.compared)  # the fastened pose and the detection, one image
+
+
+class _Killed(BaseException):
+    """kill -9 of the executive, as the runner sees it: nothing after it runs."""
+
+
+@pytest.mark.parametrize("at", ["verified", "second_fasten"])
+def test_a_run_killed_after_a_fastening_resumes_with_every_judgement_kept(tmp_path, meshes, design, at):
+    """Killed between a step's fastening and its end (or between two of its parts), the resumed run redoes no
+    fastened part and still reports every part's judgement: the whole item matches the design."""
+    cell = DesignCell(meshes, design)
+    phases: list[str] = []
+
+    def progress(k, n, phase, msg):
+        phases.append(phase)
+        if (at == "verified" and phase == "verified") or (at == "second_fasten" and phases.count("fasten") == 2):
+            raise _Killed()
+
+    first = _runner(tmp_path, cell, meshes)
+    first.progress = progress
+    with pytest.raises(_Killed):
+        first.run()
+    fastened = [c for c in cell.calls if c.startswith("fasten")]
+    summary = _runner(tmp_path, cell, meshes).run()  # the same run record: resumed
+    assert summary["steps_done"] == 3 and summary["matches_design"] is True
+    assert sorted(d["part"] for step in summary["design"] for d in step["parts"]) == LEGS
+    again = [c for c in cell.calls if c.startswith("fasten")][len(fastened):]
+    assert not set(again) & set(fastened)  # nothing fastened twice

@@ -506,6 +506,11 @@ class AssemblyRunner:
             base.offsets[p] = T_base_c @ c.offsets[p]
         base.parts = sorted(base.parts + c.parts)
         del self.bodies[c.id]
+        step = getattr(self, "_step", None)
+        if step is not None:  # the step's judgements so far: a resumed step keeps them
+            self.results = [r for r in self.results if r.get("index") != step.index] + [
+                {"index": step.index, "step_id": step.step_id, "components": step.components,
+                 "status": "in_progress", "design": list(self._step_design)}]
         self._save()
 
     def _fasten_judged(self, k: int, total: int, arm: str, c: Body, base: Body, target: np.ndarray,
@@ -737,9 +742,9 @@ class AssemblyRunner:
             self._step_design = [d for d in prev.get("design", []) if d.get("matches") is True]
             try:
                 self._check_cancel()
+                self._step_t0, self._step = t0, step
                 self.run_step(step, total)
-                result = {"index": step.index, "step_id": step.step_id, "components": step.components,
-                          "status": "done", "seconds": round(time.monotonic() - t0, 1)}
+                result = self._done_result(step)
             except Cancelled:
                 self.record.event("cancelled", step=step.index)
                 self.progress(len(self.done), total, "cancelled", f"cancelled during step {step.index}")
@@ -775,6 +780,12 @@ class AssemblyRunner:
         self.record.event("run_end", **summary)
         self.progress(done, total, "finished" if done == total else "stopped", f"{done} of {total} steps done")
         return summary
+
+    def _done_result(self, step: StepSpec) -> dict[str, Any]:
+        return {"index": step.index, "step_id": step.step_id, "components": step.components, "status": "done",
+                "seconds": round(time.monotonic() - getattr(self, "_step_t0", time.monotonic()), 1),
+                "design": list(self._step_design),
+                "matches_design": bool(self._step_design) and all(d["matches"] is True for d in self._step_design)}
 
     def matches_design(self) -> bool:
         """The whole item built as designed: every step done, every fastened part judged at a design pose."""
@@ -861,5 +872,7 @@ class AssemblyRunner:
                 self._place_measured(k, total, arm, c, base, targets[c.id])
         self.fixed.add(base.id)
         self.done.append(step.step_id)
+        # its result with it: a crash between here and the step's end must not lose the step's design judgements
+        self.results = [r for r in self.results if r.get("index") != step.index] + [self._done_result(step)]
         self._save()  # fastened is final: saved before anyone hears of it, so a crash now never redoes it
         self.progress(k, total, "verified", f"step {k} of {total} done")
