@@ -78,14 +78,20 @@ def test_allowed_pairs_and_point_clouds(setup):
     assert CoalChecker(kl, CollisionScene(bodies=[cloud])).in_collision(q)
 
 
-def test_other_arm_is_an_obstacle(setup):
+def _tools_meeting(setup):
+    """Both arms' configurations with their tools top-down at the same point above the table centre."""
     cell, kl, kr = setup
-    # both tools top-down at the same point above the table centre
     T = np.diag([1.0, -1.0, -1.0, 1.0])
     T[:3, 3] = [0.0, 0.0, 0.25]
     ql = kl.ik(T, cell.arms["left_arm"].home).q
     qr = kr.ik(T, cell.arms["right_arm"].home).q
     assert ql is not None and qr is not None
+    return ql, qr
+
+
+def test_other_arm_is_an_obstacle(setup):
+    cell, kl, kr = setup
+    ql, qr = _tools_meeting(setup)
     assert not CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, [cell.arms["right_arm"].home])])).in_collision(ql)
     assert CoalChecker(kl, CollisionScene(other_arms=[OtherArm(kr, [qr])])).in_collision(ql)
     # a planned motion: any of its configurations blocks
@@ -95,10 +101,7 @@ def test_other_arm_is_an_obstacle(setup):
 
 def test_the_other_arms_motion_blocks_between_its_samples_and_stays_a_few_geometries(setup):
     cell, kl, kr = setup
-    T = np.diag([1.0, -1.0, -1.0, 1.0])
-    T[:3, 3] = [0.0, 0.0, 0.25]
-    ql = kl.ik(T, cell.arms["left_arm"].home).q
-    qr = kr.ik(T, cell.arms["right_arm"].home).q
+    ql, qr = _tools_meeting(setup)
     swing = np.array([0.7, 0, 0, 0, 0, 0])  # the right arm's base turns through qr, where the left arm's tool is
     qa, qb = qr + swing, qr - swing
     for q in (qa, qb):  # neither end touches the left arm
