@@ -168,6 +168,8 @@ class AssemblyRunner:
         self._symmetry_cache: dict[tuple, list[np.ndarray]] = {}
         self._variant_cache: dict[tuple, list[np.ndarray]] = {}
         self._step_design: list[dict[str, Any]] = []  # design judgements of the step under way
+        self._step: StepSpec | None = None  # the step under way, and when it started
+        self._step_t0 = 0.0
         self._point_cache: dict[int, np.ndarray] = {}
         self._canonical_cache: dict[int, np.ndarray] = {}
         self.ended = False
@@ -506,7 +508,7 @@ class AssemblyRunner:
             base.offsets[p] = T_base_c @ c.offsets[p]
         base.parts = sorted(base.parts + c.parts)
         del self.bodies[c.id]
-        step = getattr(self, "_step", None)
+        step = self._step
         if step is not None:  # the step's judgements so far: a resumed step keeps them
             self.results = [r for r in self.results if r.get("index") != step.index] + [
                 {"index": step.index, "step_id": step.step_id, "components": step.components,
@@ -755,8 +757,7 @@ class AssemblyRunner:
                           "status": "failed", "reason": f"{e.reason}: {e.message}",
                           "seconds": round(time.monotonic() - t0, 1)}
                 failed = result
-            result["design"] = list(self._step_design)
-            result["matches_design"] = bool(self._step_design) and all(d["matches"] is True for d in self._step_design)
+            result.update(self._step_judged())
             snap = f"steps/step_{step.index}_cell.png"
             try:
                 self.port.snapshot(self.record.path(snap))
@@ -783,8 +784,11 @@ class AssemblyRunner:
 
     def _done_result(self, step: StepSpec) -> dict[str, Any]:
         return {"index": step.index, "step_id": step.step_id, "components": step.components, "status": "done",
-                "seconds": round(time.monotonic() - getattr(self, "_step_t0", time.monotonic()), 1),
-                "design": list(self._step_design),
+                "seconds": round(time.monotonic() - self._step_t0, 1), **self._step_judged()}
+
+    def _step_judged(self) -> dict[str, Any]:
+        """The step's design judgements so far, and whether they all match (none: not matched)."""
+        return {"design": list(self._step_design),
                 "matches_design": bool(self._step_design) and all(d["matches"] is True for d in self._step_design)}
 
     def matches_design(self) -> bool:
