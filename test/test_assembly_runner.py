@@ -421,3 +421,34 @@ def test_the_arm_nearest_to_a_part_and_its_slot_together_is_tried_first(tmp_path
                            manual_images={}, arms=["left_arm", "right_arm"])
     centre_x = transform_points(T_lie, meshes[1].vertices).mean(0)[0]
     assert plain.arm_preference(body, T_lie, slot)[0] == ("left_arm" if centre_x < 0 else "right_arm")
+
+
+def test_a_loose_base_is_the_identical_part_lying_between_the_arms(tmp_path):
+    """Two identical frames: perception named the one standing far off (in a rack) as the first step's base. The
+    step is built on the one lying between the arms; the two trade identities, and the part placed on the base
+    goes next to the frame in the middle."""
+    frame = trimesh.creation.box((0.035, 0.29, 0.45))
+    meshes = {1: frame.copy().apply_translation((-0.125, 0, 0.225)), 2: frame.copy().apply_translation((0.125, 0, 0.225)),
+              3: trimesh.creation.box((0.22, 0.03, 0.16)).apply_translation((0, -0.13, 0.2))}
+    graph = {"steps": [{"id": 0, "children": [[2], [3]]}, {"id": 1, "children": [[2, 3], [1]]}],
+             "equivalence": [[1, 2]]}
+    cell = FakeCell(meshes)
+    cell.world["p1"] = make_pose((0.125, 0.0, 0.0))  # p1's shape in the middle of the table, where p2's would be
+    cell.world["p2"] = make_pose((0.3, 0.47, 0.0))  # p2's shape far right, at the back (a rack)
+    cell.world["p3"] = make_pose((-0.3, -0.2, 0.0))
+    placed = {}
+    original = cell.place
+
+    def place(arm, body, T):
+        placed.setdefault(body.id, transform_points(T, meshes[int(body.id[1:])].centroid[None])[0])
+        original(arm, body, T)
+
+    cell.place = place
+    r = AssemblyRunner(port=cell, record=RunRecord(tmp_path / "run"), meshes=meshes, graph=graph, manual_images={},
+                       arms=["left_arm", "right_arm"], points_per_component=512, pose_source="ground_truth",
+                       arm_bases={"left_arm": (-0.55, 0.0), "right_arm": (0.55, 0.0)}, reach=0.68)
+    r.run_step(r.steps[0], 2)
+    # the backrest's place is beside the frame in the middle (shape centre at the origin), not the rack's
+    assert np.linalg.norm(placed["p3"][:2]) < 0.2 and np.linalg.norm(placed["p3"][:2] - (0.425, 0.47)) > 0.4, placed
+    events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "base_swapped" and e["twin"] == "p1" for e in events)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from m2s_ros.core.assembly.prepare import layout_base
 from m2s_ros.core.cell_config import CellConfig
 from m2s_ros.core.furniture import generator
 from m2s_ros.core.geometry import transform_points
@@ -27,8 +28,7 @@ def items() -> dict[str, object]:
 
 def _layout(item, cell, seed=100):
     meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
-    base = f"p{int(np.argmax([m.area for m in item.meshes]))}"
-    return meshes, random_layout(meshes, cell, seed=seed, base_part=base)
+    return meshes, random_layout(meshes, cell, seed=seed, base_part=f"p{layout_base(item)}")
 
 
 def test_racks_are_in_the_config_and_within_reach(cell):
@@ -283,3 +283,36 @@ def test_a_board_on_a_rack_plate_is_not_taken_for_floating(cell, items, tmp_path
         err = min(cKDTree(transform_points(truth[q], np.asarray(item.meshes[int(q[1:])].vertices))).query(est)[0].max()
                   for q in truth if item.equivalence[int(q[1:])] == item.equivalence[part])
         assert err < 0.01, (d.body.id, err)  # the farthest corner (the bottom board half hidden: 8.6 mm)
+
+
+@pytest.mark.parametrize("seed", [100, 101, 102])
+def test_the_chair_is_built_on_its_side_and_no_rack_board_hides_another(cell, items, seed):
+    """SUNDVIK's first step joins a side frame and the backrest: that frame is the build's base and lies flat on the
+    table (the chair is built on its side, every part going in from above). Boards stand in the racks as they go in
+    (the backrest with its long axis up), and none stands behind one in its rack that hides it from the camera."""
+    item = items["sundvik"]
+    base = layout_base(item)
+    assert item.part_names[base] == "side_frame_1"
+    meshes, lay = _layout(item, cell, seed)
+    pts = {p: transform_points(lay[p], np.asarray(m.vertices)) for p, m in meshes.items()}
+    lo, hi = pts[f"p{base}"].min(0), pts[f"p{base}"].max(0)
+    assert lo[2] == pytest.approx(0.0, abs=1e-6) and hi[2] - lo[2] < 0.04  # flat: its 35 mm thickness is its height
+    assembled = np.concatenate([transform_points(lay[f"p{base}"], np.asarray(m.vertices)) for m in item.meshes])
+    assert assembled[:, 2].min() > -1e-6  # the whole chair on its side stands on the table
+    back = pts["p3"]
+    assert np.ptp(back[:, 2]) == pytest.approx(box_shape(np.asarray(meshes["p3"].vertices))[2][0], abs=0.005)
+    slots = rack_slots(cell)
+    racked = {}
+    for p in meshes:
+        if p == f"p{base}" or not is_board(meshes[p]):
+            continue
+        local = [transform_points(np.linalg.inv(s[2]), pts[p]) for s in slots]
+        mid = [abs(q[:, 1].min() + q[:, 1].max()) / 2 for q in local]
+        k = int(np.argmin(mid))
+        assert mid[k] < 0.002, f"{p} is not in a slot"
+        racked[p] = (slots[k][0], slots[k][1], local[k][:, 0].min(), local[k][:, 0].max(), local[k][:, 2].max())
+    assert len(racked) == 3
+    for a, (ra, ka, a0, a1, ha) in racked.items():
+        for b, (rb, kb, b0, b1, hb) in racked.items():
+            if ra == rb and ka < kb and min(a1, b1) - max(a0, b0) > 0.01:
+                assert ha < hb - 0.08, f"{a} hides {b}"

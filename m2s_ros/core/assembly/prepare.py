@@ -123,7 +123,7 @@ def draw_layout(item: Item, cell: CellConfig, seed: int, job_name: str = "") -> 
     from m2s_ros.core.sim.layout import random_layout
 
     meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
-    base = f"p{_largest_part(item)}"
+    base = f"p{layout_base(item)}"
     # a draw whose parts do not fit on the table is redrawn (seeded, so repeatable; earlier draws unchanged):
     # the stool's four 0.43 m legs, each turned at random, needed up to 14 draws over layout seeds 100-159
     for attempt in range(LAYOUT_DRAWS):
@@ -134,5 +134,15 @@ def draw_layout(item: Item, cell: CellConfig, seed: int, job_name: str = "") -> 
     raise ValueError(f"job {job_name}: the parts of {item.name} do not fit on the table in {LAYOUT_DRAWS} layouts")
 
 
-def _largest_part(item: Item) -> int:
-    return int(np.argmax([m.area for m in item.meshes]))
+def layout_base(item: Item) -> int:
+    """The part laid out as the build's base: the base of the first step, chosen as the executive chooses it (the
+    largest component by area). SUNDVIK's largest part is its seat, which joins last; its first step's base is a
+    side frame, which then lies on the table, and the chair is built on its side."""
+    from m2s_ros.core.assembly.alignment import choose_base
+
+    steps = item.tree_steps()
+    if not steps:
+        return int(np.argmax([m.area for m in item.meshes]))
+    comps = {str(i): c for i, c in enumerate(steps[0])}
+    best = choose_base(list(comps), set(), {k: sum(item.meshes[p].area for p in c) for k, c in comps.items()})
+    return int(comps[best][0])

@@ -390,6 +390,30 @@ class AssemblyRunner:
             out[c.id] = make_pose(centre + NOISY_POSITION * d) @ R @ make_pose(-centre) @ targets[c.id]
         return out
 
+    def _base_in_place(self, base: Body, poses: dict[str, np.ndarray]) -> None:
+        """A loose base is built where both arms reach, between their bases: of the loose parts identical to it, the
+        one lying nearest there becomes the base (identities swapped). Perception tells identical parts apart only
+        by order, and SUNDVIK's first side frame came out as the one standing in a rack, not the one on the table."""
+        if base.id in self.fixed or len(base.parts) != 1 or self.arm_xy is None or base.id not in poses:
+            return
+        group = next((g for g in self.graph.get("equivalence", []) if base.parts[0] in g), [])
+        twins = [b for b in self.bodies.values() if b.id != base.id and len(b.parts) == 1 and b.parts[0] in group
+                 and b.id not in self.fixed and b.id in poses]
+        middle = self.arm_xy.mean(axis=0)
+        def off(b: Body) -> float:
+            return float(np.linalg.norm(self._centre(b.parts[0], poses[b.id])[:2] - middle))
+        best = min(twins, key=off, default=None)
+        if best is None or off(best) >= off(base) - 0.05:
+            return
+        p, q = base.parts[0], best.parts[0]
+        poses[base.id], poses[best.id] = (identity.pose_as_part(poses[best.id], q, p, self.meshes),
+                                          identity.pose_as_part(poses[base.id], p, q, self.meshes))
+        expect = getattr(self.port, "expect", None)
+        if expect:
+            expect(base.id, poses[base.id])
+            expect(best.id, poses[best.id])
+        self.record.event("base_swapped", base=base.id, twin=best.id)
+
     def assign_identical(self, comps: list[Body], base: Body, targets: dict[str, np.ndarray],
                          poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Identical movers may trade targets (identity.assign_identical: the slot nearest to where each lies)."""
@@ -832,6 +856,7 @@ class AssemblyRunner:
             if c.id not in poses:
                 raise StepFailure("not_found", f"perception did not find {c.id} (parts {c.parts})")
         base = self.bodies[choose_base([c.id for c in comps], self.fixed, {c.id: self.body_size(c) for c in comps})]
+        self._base_in_place(base, poses)
         self._check_cancel()
         self.progress(k - 1, total, "estimate", f"step {k}: poses from {self.pose_source}")
         targets = self.targets_for(step, comps, base, poses)

@@ -486,7 +486,7 @@ def sundvik_chair(height: float = SUNDVIK_HEIGHT) -> Item:
     """The real SUNDVIK chair meshes from IKEA-Manual (`ikea:Chair/sundvik`, 6 parts), turned z up and scaled
     uniformly to the real chair's height, standing on z = 0 centred on the origin. IKEA-Manual's tree and contacts
     are kept; its equivalence ('2,3,4,5') names parts of different shapes (side frame, backrest, two rails), so
-    equivalence is taken from the meshes instead: no two SUNDVIK parts here are congruent."""
+    equivalence is ours: the two side frames are one part, and so are the two rails (one mesh per pair)."""
     from .item import load_item
 
     src = load_item("ikea:Chair/sundvik")
@@ -499,8 +499,16 @@ def sundvik_chair(height: float = SUNDVIK_HEIGHT) -> Item:
                        allv[:, 2].min()])
     for m in meshes:
         m.vertices = (np.asarray(m.vertices) - centre) * s
+    # The two side frames, and the two rails, are one part each in the real chair; IKEA-Manual's meshes of a pair
+    # differ by a few mm (frames 4 mm on average, up to 11 mm; rails 8 mm in length), less than depth noise lets
+    # perception tell apart, so it swapped them. Each pair is one mesh, the second a copy of the first moved to
+    # the second's place (centre of its bounds).
+    for proto, copy in ((2, 1), (4, 5)):
+        shift = meshes[copy].bounds.mean(axis=0) - meshes[proto].bounds.mean(axis=0)
+        meshes[copy] = meshes[proto].copy()
+        meshes[copy].apply_translation(shift)
     return Item(name="sundvik_chair", family="chair", meshes=meshes, assembly_tree=src.assembly_tree,
-                equivalence=list(range(len(meshes))), connections=list(src.connections),
+                equivalence=[0, 1, 1, 3, 4, 4], connections=list(src.connections),
                 part_names=["seat", "side_frame_0", "side_frame_1", "backrest", "rail_0", "rail_1"], up_axis="z",
                 meta={"generator": "sundvik_chair", "source": "ikea:Chair/sundvik", "scale": s,
                       "real_product": "IKEA SUNDVIK children's chair", "height_m": height})

@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 MeshLike = trimesh.Trimesh | str | Path
 
-LAYOUT_VERSION = 2  # bump when a change of this module moves where parts are laid out (cached layouts are redrawn)
+LAYOUT_VERSION = 3  # bump when a change of this module moves where parts are laid out (cached layouts are redrawn)
 
 
 def _as_mesh(m: MeshLike) -> trimesh.Trimesh:
@@ -80,29 +80,44 @@ def is_board(mesh: trimesh.Trimesh) -> bool:
     return bool(ext[2] < s.board_thickness and ext[1] > s.max_width)
 
 
-def upright_rotations(mesh: trimesh.Trimesh, band: float = 0.04, seed: int = 0) -> list[np.ndarray]:
-    """Rotations (4x4, no translation) standing a board on its long edge: longest axis along x, thinnest along
-    y, middle axis up; the four sign choices, those with the most material along the top edge (where the gripper
-    takes it) first."""
+def upright_rotations(mesh: trimesh.Trimesh, band: float = 0.04, seed: int = 0, up: np.ndarray | None = None,
+                      max_height: float | None = None) -> list[np.ndarray]:
+    """Rotations (4x4, no translation) standing a board on an edge in a rack: thinnest axis across the slot (y),
+    the middle axis up (on its long edge), or the longest where `up` asks for it, within `max_height`.
+
+    `up`: the mesh-frame direction that points up at the board's target (the assembled item on the base). A board
+    presented already turned as it is inserted keeps the tool top-down all the way: on its side the chair's backrest
+    goes in with its long axis vertical, and from a top edge grasp on its long edge the wrist would have to turn a
+    quarter about the board's thickness. Without `up`: on the long edge, the sign choices with the most material
+    along the top edge (where the gripper takes it) first."""
     from m2s_ros.core.planning.grasps import box_shape
 
-    _, V, _, _ = box_shape(np.asarray(mesh.vertices, float))
-    E = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, 1.0, 0]])  # world axis for each PCA axis
+    _, V, ext, _ = box_shape(np.asarray(mesh.vertices, float))
     pts = sample_surface(mesh, 600, seed=seed)[0]
+    up_hint = None if up is None else np.asarray(up, float) / np.linalg.norm(up)
     out = []
-    for sx, sz in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
-        W = V * np.array([sx, sz, 1.0])
-        R = E @ W.T
-        if np.linalg.det(R) < 0:  # the thin axis' sign is free: keep a proper rotation
-            W[:, 2] *= -1
+    # (world axis of the longest, the middle, the thinnest box axis): on the long edge, or on the short one
+    for stand in ((0, 2, 1), (2, 0, 1)):
+        if stand[1] == 0 and (up_hint is None or (max_height is not None and ext[0] > max_height)):
+            continue
+        E = np.zeros((3, 3))
+        for k, w in enumerate(stand):
+            E[w, k] = 1.0
+        for sx, sz in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
+            W = V * np.array([sx, sz, 1.0])
             R = E @ W.T
-        z = pts @ R[2]
-        top_share = float(np.mean(z > z.max() - band))
-        T = np.eye(4)
-        T[:3, :3] = R
-        out.append((-round(top_share, 2), len(out), T))
-    out.sort(key=lambda t: t[:2])
-    return [T for _, _, T in out]
+            if np.linalg.det(R) < 0:  # the thin axis' sign is free: keep a proper rotation
+                W[:, 2] *= -1
+                R = E @ W.T
+            z = pts @ R[2]
+            top_share = float(np.mean(z > z.max() - band))
+            # the mesh axis that points up in the rack, against the one that points up at the target
+            match = 0.0 if up_hint is None else float(R[2] @ up_hint)
+            T = np.eye(4)
+            T[:3, :3] = R
+            out.append((-round(match, 2), -round(top_share, 2), len(out), T))
+    out.sort(key=lambda t: t[:3])
+    return [T for *_, T in out]
 
 
 def rack_slots(cell: CellConfig) -> list[tuple[str, int, np.ndarray, float]]:
@@ -133,17 +148,19 @@ def board_in_rack(mesh: trimesh.Trimesh, T_world_slot: np.ndarray, R: np.ndarray
 
 
 def place_boards(ms: Mapping[str, trimesh.Trimesh], cell: CellConfig, rng: np.random.Generator,
-                 targets: Mapping[str, np.ndarray] | None = None, clearance: float = 0.004, max_height: float = 0.40
-                 ) -> dict[str, np.ndarray]:
+                 targets: Mapping[str, np.ndarray] | None = None, clearance: float = 0.004, max_height: float = 0.40,
+                 up: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """T_world_mesh of each board that fits a free rack slot (thickness + clearance within the slot's width,
     length within the rack's plus 5 cm each side); thick boards first, into the narrowest slot that takes them,
     in the rack nearest the board's place in the assembled item (`targets`: xy per board) when it has one free:
-    the arm that reaches that rack then reaches the board's slot too, with no hand-over."""
+    the arm that reaches that rack then reaches the board's slot too, with no hand-over. `up`: the mesh-frame
+    direction that is up in the assembled item on the base (`upright_rotations`)."""
     from m2s_ros.core.planning.grasps import box_shape
 
     racks = {r.name: r for r in cell.racks}
     free = rack_slots(cell)
     out: dict[str, np.ndarray] = {}
+    shown: list[tuple] = []  # (rack, slot index, x from, x to in the slot frame, height) of each board placed
     shapes = {pid: box_shape(np.asarray(m.vertices, float))[2] for pid, m in ms.items()}
     def sided(k: str) -> bool:  # its place is off the centre line: one rack is better for it
         g = None if targets is None else targets.get(k)
@@ -151,7 +168,9 @@ def place_boards(ms: Mapping[str, trimesh.Trimesh], cell: CellConfig, rng: np.ra
 
     # boards that need a given rack first, then thick before thin (the wide slots are few)
     for pid in sorted(ms, key=lambda k: (not sided(k), -shapes[k][2], k)):
-        ext = shapes[pid]
+        R = upright_rotations(ms[pid], up=up, max_height=max_height)[0]
+        ext = np.ptp(transform_points(R, np.asarray(ms[pid].vertices, float)), axis=0)  # along, across, up
+        ext = np.array([ext[0], ext[2], ext[1]])  # as the box's: along the slot, up, across
         fits = [s for s in free if ext[2] + clearance <= s[3] and ext[1] <= max_height
                 and ext[0] <= racks[s[0]].length + 0.10]
         if not fits:
@@ -167,10 +186,42 @@ def place_boards(ms: Mapping[str, trimesh.Trimesh], cell: CellConfig, rng: np.ra
         # the camera looks from the front: a tall board in a front slot would hide a low one behind it, so tall
         # boards take the back-most free slot and low ones the front-most
         tall = ext[1] > 0.15
-        slot = max(fits, key=lambda s: (s[1] if tall else -s[1], float(rng.random())))
+        # and no board may hide another: a slot with a clear view at the end stop, else at the rack's other end
+        # (SUNDVIK's seat, as tall as the backrest behind it, stands at the other end); else as before
+        clear = {id(s): e for s in fits if (e := _clear_end(s, ext, racks[s[0]], shown)) is not None}
+        slot = max([s for s in fits if id(s) in clear] or fits,
+                   key=lambda s: (s[1] if tall else -s[1], float(rng.random())))
         free.remove(slot)
-        out[pid] = board_in_rack(ms[pid], slot[2], upright_rotations(ms[pid])[0], stop_x=racks[slot[0]].stop_x())
+        stop_x = clear.get(id(slot), racks[slot[0]].stop_x())
+        out[pid] = board_in_rack(ms[pid], slot[2], R, stop_x=stop_x)
+        half = ext[0] / 2
+        x = 0.0 if stop_x is None else stop_x - np.sign(stop_x) * half
+        shown.append((slot[0], slot[1], x - half, x + half, float(ext[1])))
     return out
+
+
+def _clear_end(slot: tuple, ext: np.ndarray, rack, shown: list[tuple], hides: float = 0.08,
+               overlap: float = 0.01) -> float | None:
+    """Slot-frame x of the end a board stands against (the end stop, else the rack's other end) where it neither
+    hides a board behind it nor is hidden by one in front (in one rack, slot index grows away from the camera); a
+    board hides one behind it where their lengths overlap and it is not `hides` lower. None when neither end is
+    clear."""
+    stop = rack.stop_x()
+    ends = [None] if stop is None else [stop, -float(np.sign(stop)) * (rack.length / 2 - 0.005)]
+    half = ext[0] / 2
+    for end in ends:
+        x = 0.0 if end is None else end - np.sign(end) * half
+        lo, hi = x - half, x + half
+        bad = False
+        for r, k, a, b, h in shown:
+            if r != slot[0] or min(hi, b) - max(lo, a) <= overlap:
+                continue
+            front_h, back_h = (h, ext[1]) if k < slot[1] else (ext[1], h)
+            if front_h > back_h - hides:
+                bad = True
+        if not bad:
+            return end
+    return None
 
 
 def _reachable(xy: np.ndarray, cell: CellConfig, reach: float, min_dist: float, both: bool = True) -> bool:
@@ -197,14 +248,21 @@ def base_resting_pose(meshes: Mapping[str, trimesh.Trimesh], base_part: str) -> 
     item_pts = np.asarray(item.vertices)
     other_pts = np.concatenate([np.asarray(m.vertices) for k, m in meshes.items() if k != base_part] or
                                [np.empty((0, 3))])
+    # surface samples, to weigh how much of the item's footprint is the base's
+    samples = {k: sample_surface(m, max(50, int(4e4 * m.area)), seed=0)[0] for k, m in meshes.items()}
     chosen = None
-    # best: the base part alone touches the table (it carries the item); else: it touches it among others
-    for only_base in (True, False):
+    # best: the base part alone touches the table (it carries the item); next: it carries most of the
+    # footprint (SUNDVIK on its side: the seat's 10 mm edge is flush with the side frame's face); else: it touches
+    # the table among others
+    for tier in ("only", "most", "among"):
         for T in T_all:
             zmin_item = transform_points(T, item_pts)[:, 2].min()
             base_down = transform_points(T, base_pts)[:, 2].min() <= zmin_item + 2e-3
             others_up = len(other_pts) == 0 or transform_points(T, other_pts)[:, 2].min() > zmin_item + 2e-3
-            if base_down and (others_up or not only_base):
+            if tier == "most" and base_down and not others_up:
+                low = {k: int(np.sum(transform_points(T, p)[:, 2] <= zmin_item + 2e-3)) for k, p in samples.items()}
+                base_down = low[base_part] >= 0.75 * sum(low.values())
+            if base_down and (others_up or tier != "only"):
                 chosen = T
                 break
         if chosen is not None:
@@ -254,7 +312,8 @@ def random_layout(
             goals = None if base_part is None else {
                 pid: transform_points(placed[base_part], np.asarray(m.vertices)).mean(axis=0)[:2]
                 for pid, m in boards.items()}
-            placed.update(place_boards(boards, cell, rng, goals))
+            up = None if base_part is None else placed[base_part][2, :3]  # the world's z in the item's frame
+            placed.update(place_boards(boards, cell, rng, goals, up=up))
     # biggest parts first: they are the hardest to fit
     order = sorted((pid for pid in ms if pid not in placed), key=lambda k: -float(np.prod(ms[k].extents)))
     for pid in order:
