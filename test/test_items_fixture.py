@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from m2s_ros.core.assembly.prepare import layout_base
+from m2s_ros.core.assembly.prepare import draw_layout, layout_base
 from m2s_ros.core.cell_config import CellConfig
 from m2s_ros.core.furniture import generator
 from m2s_ros.core.geometry import transform_points
@@ -28,7 +28,7 @@ def items() -> dict[str, object]:
 
 def _layout(item, cell, seed=100):
     meshes = {f"p{i}": m for i, m in enumerate(item.meshes)}
-    return meshes, random_layout(meshes, cell, seed=seed, base_part=f"p{layout_base(item)}")
+    return meshes, draw_layout(item, cell, seed)
 
 
 def test_racks_are_in_the_config_and_within_reach(cell):
@@ -304,15 +304,79 @@ def test_the_chair_is_built_on_its_side_and_no_rack_board_hides_another(cell, it
     slots = rack_slots(cell)
     racked = {}
     for p in meshes:
-        if p == f"p{base}" or not is_board(meshes[p]):
+        if p in (f"p{base}", "p1") or not is_board(meshes[p]):
             continue
         local = [transform_points(np.linalg.inv(s[2]), pts[p]) for s in slots]
         mid = [abs(q[:, 1].min() + q[:, 1].max()) / 2 for q in local]
         k = int(np.argmin(mid))
         assert mid[k] < 0.002, f"{p} is not in a slot"
         racked[p] = (slots[k][0], slots[k][1], local[k][:, 0].min(), local[k][:, 0].max(), local[k][:, 2].max())
-    assert len(racked) == 3
+    assert len(racked) == 2  # the backrest and the seat; the other side frame lies on the table as it goes in
+    R_base, R_other = lay[f"p{base}"][:3, :3], lay["p1"][:3, :3]
+    assert abs((R_base.T @ R_other)[2, 2]) > 0.99 and (R_base @ R_other.T)[2, 2] > 0.99  # turned about z only
+    assert np.ptp(pts["p1"][:, 2]) < 0.04 and pts["p1"][:, 2].min() == pytest.approx(0.0, abs=1e-6)
+    from m2s_ros.core.mesh import sample_surface
+
+    g = grasp_candidates(transform_points(lay["p1"], sample_surface(meshes["p1"], 2048, seed=0)[0]))
+    assert g and g[0].kind == "member_top" and g[0].approach @ (0, 0, -1) > 0.99
     for a, (ra, ka, a0, a1, ha) in racked.items():
         for b, (rb, kb, b0, b1, hb) in racked.items():
-            if ra == rb and ka < kb and min(a1, b1) - max(a0, b0) > 0.01:
+            if ra == rb and ka < kb and min(a1, b1) - max(a0, b0) > 0.5 * (b1 - b0):
                 assert ha < hb - 0.08, f"{a} hides {b}"
+    # the rails stand upright in slots too (upright in the chair on its side), taken at their top end from above
+    for p in ("p4", "p5"):
+        assert np.ptp(pts[p][:, 2]) == pytest.approx(0.225, abs=0.003)
+        g = grasp_candidates(pts[p])
+        assert g and g[0].kind == "stick_top" and g[0].approach @ (0, 0, -1) > 0.99
+        assert g[0].T_world_tool[2, 3] == pytest.approx(pts[p][:, 2].max() - 0.05, abs=0.002)
+        assert {round(float(x.T_world_tool[2, 3]), 4) for x in g} == {round(float(g[0].T_world_tool[2, 3]), 4)}
+
+
+def test_a_rail_registered_on_its_end_in_a_slot_is_set_on_the_plate(cell, items):
+    """A part racked on its short end (a rail that goes in standing) is held by the slot like a board on its long
+    edge: registered 30 mm high and 8 deg off, it is set upright on the plate."""
+    from scipy.spatial.transform import Rotation
+
+    from m2s_ros.core.mesh import sample_surface
+    from m2s_ros.core.perception.fixtures import slots_of_cell, snap_to_slot
+
+    rail = items["sundvik"].meshes[4]
+    slot = slots_of_cell(cell)[1]
+    up = box_shape(np.asarray(rail.vertices))[1][:, 0]  # the long axis, up
+    T_true = board_in_rack(rail, slot.T_world_slot, upright_rotations(rail, up=up, max_height=0.4)[0])
+    pts = sample_surface(rail, 2000, seed=0)[0]
+    assert np.ptp(transform_points(T_true, pts)[:, 2]) > 0.2
+    T_reg = T_true.copy()
+    T_reg[:3, :3] = Rotation.from_euler("x", 8, degrees=True).as_matrix() @ T_reg[:3, :3]
+    T_reg[2, 3] += 0.03
+    T = snap_to_slot(T_reg, pts, transform_points(T_true, pts), slots_of_cell(cell))
+    assert T is not None
+    assert np.abs(transform_points(T, pts) - transform_points(T_true, pts)).max() < 2e-3
+
+
+def test_a_frame_lying_flat_is_taken_from_above_across_a_bar_and_a_solid_board_is_not(items):
+    """SUNDVIK's side frame lying flat: top-down across one of its outer bars (about 32 mm), where the opening
+    beside it leaves the inner finger room; the fingers straddle the bar. The seat, a solid board, has no such
+    grasp."""
+    from m2s_ros.core.mesh import sample_surface
+    from m2s_ros.core.planning.grasps import member_grasps
+
+    chair = items["sundvik"]
+    R = np.eye(4)
+    R[:3, :3] = [[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]]  # the frame's thin axis (x) up
+    pts = transform_points(R, sample_surface(chair.meshes[2], 2048, seed=0)[0])
+    pts[:, 2] -= pts[:, 2].min()
+    gs = member_grasps(pts)
+    assert gs
+    for g in gs:
+        assert g.approach @ (0, 0, -1) > 0.99 and 0.02 < g.width < 0.05
+        close = g.T_world_tool[:3, 1]
+        p = g.T_world_tool[:3, 3]
+        # material under the tool point, none at either finger 3 cm out along the closing axis
+        d = np.linalg.norm((pts - p)[:, :2], axis=1)
+        assert (d < 0.01).sum() > 0
+        for side in (1, -1):
+            q = p + side * (g.width / 2 + 0.012) * close
+            assert (np.linalg.norm((pts - q)[:, :2], axis=1) < 0.006).sum() == 0
+    seat = sample_surface(chair.meshes[0], 2048, seed=0)[0]
+    assert member_grasps(seat) == []

@@ -75,11 +75,12 @@ def snap_to_slot(T_world_body: np.ndarray, body_points: np.ndarray, seen: np.nda
             continue
         T_slot_box = invert(slot.T_world_slot) @ T_world_body @ T_body_box
         local = transform_points(invert(slot.T_world_slot), pts)
-        # standing in this slot: thin axis across it, middle axis up, near its floor and centre line
+        # standing in this slot: thin axis across it, the middle axis up (on its long edge) or the longest (on its
+        # end, as a part that goes in standing is racked), near its floor and centre line
         R = T_slot_box[:3, :3]
         C = _CUBE[np.argmax([np.trace(M.T @ R) for M in _CUBE])]
         tilt = np.degrees(np.arccos(np.clip((np.trace(C.T @ R) - 1) / 2, -1, 1)))
-        if tilt > max_tilt_deg or abs(C[1, 2]) < 0.5 or abs(C[2, 1]) < 0.5:
+        if tilt > max_tilt_deg or abs(C[1, 2]) < 0.5:
             continue
         if abs(float(np.median(local[:, 1]))) > slot.width / 2 + max_shift or not (
                 -max_shift <= local[:, 2].min() <= max_rise):

@@ -3,6 +3,7 @@
 - Stick-shaped parts (one PCA axis much longer than the other two): at the centroid, top-down, the fingers closing
   across the thin horizontal axis (plus a few offsets along the stick, ranked lower, for when the centroid is
   blocked or out of reach).
+- Frames lying flat (boards with openings): top-down across an outer bar, as a stick (`member_grasps`).
 - Flat, thin parts (boards): on a thin edge, the fingers closing across the board's thickness, the tool point
   `edge_depth` (about 3 cm) inside the edge face ("below the top surface" for a board standing on its edge), on
   each rim edge whose approach does not come from below.
@@ -136,7 +137,9 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
     if kind in ("stick", "block"):
         long_axis = V[:, 0]
         horiz = long_axis - (long_axis @ Z) * Z
-        if np.linalg.norm(horiz) < 1e-3:  # a stick standing upright: close across its thinner axis
+        standing = np.linalg.norm(horiz) < 0.3  # within about 17 deg of upright
+        offsets = s.stick_offsets[:1] if standing else s.stick_offsets  # along its length is up: no offsets
+        if standing:  # a stick standing upright: close across its thinner axis
             horiz = V[:, 1] - (V[:, 1] @ Z) * Z
         horiz /= np.linalg.norm(horiz)
         close = np.cross(Z, horiz)
@@ -144,7 +147,7 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
         width = float(np.ptp(pts @ close))
         if width <= s.max_width:
             top = float(pts[:, 2].max())
-            for k, off in enumerate(s.stick_offsets):
+            for k, off in enumerate(offsets):
                 p = centroid + off * ext[0] / 2 * horiz
                 p[2] = max(centroid[2], table_z + s.table_clearance, top - 0.05)
                 for flip in (1.0, -1.0):  # the same grasp turned half a turn about the approach
@@ -182,7 +185,48 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
                                 for flip in (1.0, -1.0):
                                     out.append(Grasp(_frame(a, flip * y, p), width / max(np.cos(tilt), 0.5),
                                                      "board_edge", prior))
+    if kind == "board":
+        out += member_grasps(points_world, s, table_z)
     out.sort(key=lambda g: -g.prior)
+    return out
+
+
+def member_grasps(points_world: np.ndarray, s: GraspSettings = GraspSettings(), table_z: float = 0.0,
+                  window: float = 0.015, bin_size: float = 0.004, finger_gap: float = 0.025) -> list[Grasp]:
+    """Top-down grasps across an outer member of a frame lying flat (SUNDVIK's side frame: an open board): the
+    stick heuristic on the bar along a long edge, where the bar is narrower than the open gripper and an opening
+    inside it leaves room for the inner finger. A solid board lying flat has none. Ranked above the edge grasps of
+    a board lying flat, whose lower finger would be under it."""
+    centre, V, ext, centroid = box_shape(points_world)
+    if abs(float(V[:, 2] @ Z)) < 0.9:  # not lying flat
+        return []
+    pts = np.asarray(points_world, float)
+    proj = (pts - centre) @ V
+    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    top = float(pts[:, 2].max())
+    n_bins = int(np.ceil(ext[1] / bin_size)) + 1
+    out: list[Grasp] = []
+    for sign in (1.0, -1.0):  # the two long edges
+        edge = hi[1] if sign > 0 else lo[1]
+        for f in np.linspace(-0.8, 0.8, 9):  # along the edge
+            a = (lo[0] + hi[0]) / 2 + f * ext[0] / 2
+            near = proj[np.abs(proj[:, 0] - a) < window]
+            if len(near) < 10:
+                continue
+            solid = np.zeros(n_bins, bool)
+            solid[np.clip((sign * (edge - near[:, 1]) / bin_size).astype(int), 0, n_bins - 1)] = True
+            if not solid[0] or solid.all():
+                continue
+            w = int(np.argmin(solid))  # the bar: solid from the edge up to the first empty bin
+            rest = solid[w:]
+            gap = int(np.argmax(rest)) if rest.any() else len(rest)
+            width = w * bin_size
+            if width + 0.01 > s.max_width or gap * bin_size < finger_gap:
+                continue
+            p = centre + V[:, 0] * a + V[:, 1] * (edge - sign * width / 2)
+            p[2] = max(float(centroid[2]), table_z + s.table_clearance, top - 0.05)
+            for flip in (1.0, -1.0):
+                out.append(Grasp(_frame(-Z, flip * V[:, 1], p), width, "member_top", 0.9 - 0.1 * abs(f)))
     return out
 
 

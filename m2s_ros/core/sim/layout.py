@@ -20,6 +20,7 @@ log = logging.getLogger(__name__)
 
 MeshLike = trimesh.Trimesh | str | Path
 
+RACK_MAX_HEIGHT = 0.40  # m, the tallest a part may stand in a rack
 LAYOUT_VERSION = 3  # bump when a change of this module moves where parts are laid out (cached layouts are redrawn)
 
 
@@ -78,6 +79,31 @@ def is_board(mesh: trimesh.Trimesh) -> bool:
     s = GraspSettings()
     _, _, ext, _ = box_shape(np.asarray(mesh.vertices, float))
     return bool(ext[2] < s.board_thickness and ext[1] > s.max_width)
+
+
+def _lies_in_item(mesh: trimesh.Trimesh, up: np.ndarray) -> bool:
+    """A board that lies flat in the item built on the base and that, lying flat, has a bar to take from above (an
+    open frame: SUNDVIK's second side frame, which goes on top of the chair on its side): it lies on the table as
+    it goes in, not in a rack (from a rack's top edge the wrist would have to turn it flat)."""
+    from m2s_ros.core.planning.grasps import box_shape, member_grasps
+
+    _, V, _, _ = box_shape(np.asarray(mesh.vertices, float))
+    u = np.asarray(up, float) / np.linalg.norm(up)
+    if abs(float(V[:, 2] @ u)) < 0.9:
+        return False
+    # the board turned so that `up` is up, as its member grasps would see it on the table
+    R = trimesh.geometry.align_vectors(u, [0.0, 0.0, 1.0])
+    return bool(member_grasps(transform_points(R, sample_surface(mesh, 2048, seed=0)[0])))
+
+
+def _stands_in_item(mesh: trimesh.Trimesh, up: np.ndarray, max_height: float = RACK_MAX_HEIGHT,
+                    max_thickness: float = 0.045) -> bool:
+    """A stick whose long axis is vertical in the item built on the base, short enough to stand in a rack slot."""
+    from m2s_ros.core.planning.grasps import GraspSettings, box_shape, classify
+
+    _, V, ext, _ = box_shape(np.asarray(mesh.vertices, float))
+    return bool(classify(ext, GraspSettings()) == "stick" and ext[0] <= max_height and ext[2] <= max_thickness
+                and abs(float(V[:, 0] @ np.asarray(up, float))) > 0.9 * np.linalg.norm(up))
 
 
 def upright_rotations(mesh: trimesh.Trimesh, band: float = 0.04, seed: int = 0, up: np.ndarray | None = None,
@@ -148,7 +174,8 @@ def board_in_rack(mesh: trimesh.Trimesh, T_world_slot: np.ndarray, R: np.ndarray
 
 
 def place_boards(ms: Mapping[str, trimesh.Trimesh], cell: CellConfig, rng: np.random.Generator,
-                 targets: Mapping[str, np.ndarray] | None = None, clearance: float = 0.004, max_height: float = 0.40,
+                 targets: Mapping[str, np.ndarray] | None = None, clearance: float = 0.003,
+                 max_height: float = RACK_MAX_HEIGHT,
                  up: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """T_world_mesh of each board that fits a free rack slot (thickness + clearance within the slot's width,
     length within the rack's plus 5 cm each side); thick boards first, into the narrowest slot that takes them,
@@ -204,8 +231,8 @@ def _clear_end(slot: tuple, ext: np.ndarray, rack, shown: list[tuple], hides: fl
                overlap: float = 0.01) -> float | None:
     """Slot-frame x of the end a board stands against (the end stop, else the rack's other end) where it neither
     hides a board behind it nor is hidden by one in front (in one rack, slot index grows away from the camera); a
-    board hides one behind it where their lengths overlap and it is not `hides` lower. None when neither end is
-    clear."""
+    board hides one behind it where it covers over half its length and is not `hides` lower. None when neither end
+    is clear."""
     stop = rack.stop_x()
     ends = [None] if stop is None else [stop, -float(np.sign(stop)) * (rack.length / 2 - 0.005)]
     half = ext[0] / 2
@@ -216,8 +243,9 @@ def _clear_end(slot: tuple, ext: np.ndarray, rack, shown: list[tuple], hides: fl
         for r, k, a, b, h in shown:
             if r != slot[0] or min(hi, b) - max(lo, a) <= overlap:
                 continue
-            front_h, back_h = (h, ext[1]) if k < slot[1] else (ext[1], h)
-            if front_h > back_h - hides:
+            (front_h, back_h), back_len = ((h, ext[1]), hi - lo) if k < slot[1] else ((ext[1], h), b - a)
+            # a narrow rail in front of a frame hides only a strip of it
+            if front_h > back_h - hides and min(hi, b) - max(lo, a) > 0.5 * back_len:
                 bad = True
         if not bad:
             return end
@@ -305,20 +333,29 @@ def random_layout(
         item_pts = np.concatenate([transform_points(T, np.asarray(m.vertices)) for m in ms.values()])
         boxes.append(_footprint(item_pts, gap))
     if racks and cell.racks:
-        # flat, thin parts stand in the board racks (the paper's fixture), taken along their thin top edge
-        boards = {pid: m for pid, m in ms.items() if pid not in placed and is_board(m)}
+        # flat, thin parts stand in the board racks (the paper's fixture), taken along their thin top edge; so do
+        # sticks that stand upright in the item built on the base (SUNDVIK's rails, the chair on its side): taken
+        # from above at their top end, they go in with the tool top-down
+        up = None if base_part is None else placed[base_part][2, :3]  # the world's z in the item's frame
+        boards = {pid: m for pid, m in ms.items() if pid not in placed and (
+            (is_board(m) and not (up is not None and _lies_in_item(m, up))) or (up is not None and _stands_in_item(m, up)))}
         if boards:
             # where each board goes in the item assembled on the base (all parts share the item's frame)
             goals = None if base_part is None else {
                 pid: transform_points(placed[base_part], np.asarray(m.vertices)).mean(axis=0)[:2]
                 for pid, m in boards.items()}
-            up = None if base_part is None else placed[base_part][2, :3]  # the world's z in the item's frame
             placed.update(place_boards(boards, cell, rng, goals, up=up))
     # biggest parts first: they are the hardest to fit
     order = sorted((pid for pid in ms if pid not in placed), key=lambda k: -float(np.prod(ms[k].extents)))
     for pid in order:
         mesh = ms[pid]
         T_stable, prob = _stable_poses(mesh)
+        square = base_part is not None and is_board(mesh) and _lies_in_item(mesh, placed[base_part][2, :3])
+        if square:
+            # as it goes in, up to a turn about the vertical: a top-down grasp cannot turn it over
+            T_stable, prob = np.eye(4)[None].copy(), np.ones(1)
+            T_stable[0, :3, :3] = placed[base_part][:3, :3]
+            T_stable[0, 2, 3] = -transform_points(T_stable[0], np.asarray(mesh.vertices))[:, 2].min()
         verts = np.asarray(mesh.vertices)
         for attempt in range(max_tries):
             # the band both arms reach is narrow; late tries accept one arm's reach rather than fail the layout
@@ -326,7 +363,10 @@ def random_layout(
             T0 = T_stable[rng.choice(len(T_stable), p=prob)]
             if _stands_on_end(mesh, T0):
                 T0 = next((Ts for Ts in T_stable if not _stands_on_end(mesh, Ts)), T0)
-            T = _rot_z(rng.uniform(-np.pi, np.pi)) @ T0
+            # a frame as large as the base fits beside it only square to the table
+            yaw = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2]) + rng.uniform(-0.05, 0.05) if square else \
+                rng.uniform(-np.pi, np.pi)
+            T = _rot_z(float(yaw)) @ T0
             pts = transform_points(T, verts)
             centre = (pts[:, :2].min(axis=0) + pts[:, :2].max(axis=0)) / 2
             xy = rng.uniform(lo, hi)
