@@ -38,9 +38,10 @@ def _footprints(layout, meshes):
 
 
 def test_layout_on_table_apart_and_deterministic(cell, small_table):
-    a = random_layout(small_table, cell, seed=5, base_part="top")
-    b = random_layout(small_table, cell, seed=5, base_part="top")
-    c = random_layout(small_table, cell, seed=6, base_part="top")
+    # without the racks: legs that stand at their target and are short enough for a slot stand in one
+    a = random_layout(small_table, cell, seed=5, base_part="top", racks=False)
+    b = random_layout(small_table, cell, seed=5, base_part="top", racks=False)
+    c = random_layout(small_table, cell, seed=6, base_part="top", racks=False)
     for pid in a:
         np.testing.assert_array_equal(a[pid], b[pid])
     assert any(not np.allclose(a[p], c[p]) for p in a)

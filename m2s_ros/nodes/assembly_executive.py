@@ -154,9 +154,12 @@ class RosCellPort:
         rep = self._json("/motion_planner/set_scene", scene, timeout=20.0)
         self._scene = (rep.get("scene_id"), scene)
 
-    def _body_json(self, b: Body) -> dict[str, Any]:
-        return {"id": b.id, "meshes": [{"path": str(self.prepared.mesh_path(p)), "pose": pose_to_json(b.offsets[p])}
-                                       for p in b.parts]}
+    def _body_json(self, b: Body, collision: bool = False) -> dict[str, Any]:
+        """A body's meshes for perception, or (`collision`) the meshes the simulator collides with, for planning: an
+        open frame is its convex pieces, not its hull (SUNDVIK's side frame as one hull left no room inside it for
+        the finger of a grasp across its bar)."""
+        path = self.prepared.collision_path if collision else self.prepared.mesh_path
+        return {"id": b.id, "meshes": [{"path": str(path(p)), "pose": pose_to_json(b.offsets[p])} for p in b.parts]}
 
     @staticmethod
     def _trajectory(plan: dict[str, Any], name: str) -> dict[str, Any] | None:
@@ -248,7 +251,7 @@ class RosCellPort:
         poses = {**self.poses, **(at or {})}
         for b in self.bodies.values():
             if b.id in poses:
-                bodies.append({**self._body_json(b), "pose": pose_to_json(poses[b.id])})
+                bodies.append({**self._body_json(b, collision=True), "pose": pose_to_json(poses[b.id])})
         scene = {"parts": bodies, "held": held or self.held}
         self.record.path("planning_scene.json").write_text(json.dumps(scene))  # the last scene, for debugging
         self._send_scene(scene)
@@ -986,6 +989,8 @@ class AssemblyExecutive(M2SNode):
         t0 = time.monotonic()
         job = Job.load(self.job_ref)  # re-read: `m2s param set` may change the job
         prepared = prepare_job(job, self.cell)
+        for part in range(len(prepared.item.meshes)):  # decomposed once per item, before any plan needs them
+            prepared.collision_path(part)
         record, resumed = self._record_for(job)
         record.event("assemble", job=job.name, resumed=resumed, source=job.source)
         port = RosCellPort(self, prepared, record)

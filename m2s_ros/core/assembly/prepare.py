@@ -4,7 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -30,9 +30,18 @@ class PreparedJob:
     item_dir: Path  # item.json + parts/NN.obj (IKEA-Manual layout)
     manual_dir: Path  # cover.png, step_K.png pages, crops/step_K.png drawings
     layout: dict[str, np.ndarray]  # body id "p<k>" -> T_world_mesh on the table
+    _collision: dict[int, Path] = field(default_factory=dict, repr=False)
 
     def mesh_path(self, part: int) -> Path:
         return self.item_dir / "parts" / f"{part:02d}.obj"
+
+    def collision_path(self, part: int) -> Path:
+        """The mesh the simulator collides with (its convex decomposition when not convex), kept beside the item."""
+        from m2s_ros.core.sim.world import collision_mesh
+
+        if part not in self._collision:
+            self._collision[part] = collision_mesh(self.mesh_path(part), self.item_dir / "collision")
+        return self._collision[part]
 
 
 def materialise_item(ref: str, cache: Path) -> tuple[Item, Path]:

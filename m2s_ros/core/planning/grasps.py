@@ -125,8 +125,11 @@ def classify(ext: np.ndarray, s: GraspSettings) -> str:
     return "block"
 
 
-def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(), table_z: float = 0.0) -> list[Grasp]:
-    """Candidate grasps, best prior first. Empty when no heuristic fits (e.g. wider than the gripper)."""
+def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(), table_z: float = 0.0,
+                     pieces: list[np.ndarray] | None = None) -> list[Grasp]:
+    """Candidate grasps, best prior first. Empty when no heuristic fits (e.g. wider than the gripper). `pieces`:
+    the part's convex pieces (world vertices) where `points_world` are only their corners; a frame's bars are found
+    on their surfaces."""
     centre, V, ext, centroid = part_shape(points_world)
     kind = classify(ext, s)
     if kind == "stick" and ext[2] < s.board_thickness and ext[1] > s.max_width:
@@ -186,9 +189,19 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
                                     out.append(Grasp(_frame(a, flip * y, p), width / max(np.cos(tilt), 0.5),
                                                      "board_edge", prior))
     if kind == "board":
-        out += member_grasps(points_world, s, table_z)
+        out += member_grasps(points_world if pieces is None else piece_surface(pieces), s, table_z)
     out.sort(key=lambda g: -g.prior)
     return out
+
+
+def piece_surface(pieces: list[np.ndarray], n: int = 3000, seed: int = 0) -> np.ndarray:
+    """Points on the surfaces of convex pieces given by their vertices (a planning-scene body's meshes)."""
+    import trimesh
+
+    from m2s_ros.core.mesh import sample_surface
+
+    hulls = [trimesh.convex.convex_hull(np.asarray(v, float)) for v in pieces if len(v) >= 4]
+    return sample_surface(hulls, n, seed=seed)[0]
 
 
 def member_grasps(points_world: np.ndarray, s: GraspSettings = GraspSettings(), table_z: float = 0.0,

@@ -375,8 +375,11 @@ class MotionPlanner:
     def rank_grasps(self, arm: str, part_id: str, scene: PlanningScene, q_start: np.ndarray) -> list[tuple[float, Grasp, np.ndarray]]:
         """Feasible grasps (IK, collision-free at grasp and pre-grasp), best first: reachability and clearance."""
         sp = scene.parts[part_id]
-        pts = np.vstack([scene.parts[p].world_points() for p in scene.group(part_id)])
-        cands = grasp_candidates(pts, self.grasp_settings, table_z=0.0)
+        group = [scene.parts[p] for p in scene.group(part_id)]
+        pts = np.vstack([sp.world_points() for sp in group])
+        pieces = [transform_points(sp.T_world_mesh, v) for sp in group if sp.points is None
+                  for v in sp.body().vertex_sets()]
+        cands = grasp_candidates(pts, self.grasp_settings, table_z=0.0, pieces=pieces or None)
         checker = self._checker(arm, scene)
         ranked = []
         for g in cands[: self.max_grasp_attempts]:
