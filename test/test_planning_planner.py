@@ -259,3 +259,23 @@ def test_the_pre_place_pose_clears_mates_the_part_goes_in_beside(planner):
     away = mp.plan_place("left_arm", held, at([-0.2, -0.25, 0.4], np.pi / 2), sc, pick.q_end, mating=["base"],
                          insertion_dir=(0, 0, -1))
     assert away.ok and "preplace" not in away.stats
+
+
+def test_a_pick_toward_a_place_takes_a_grasp_that_reaches_it(planner):
+    """The left arm picks the stick; where it goes next lies at the edge of the left arm's reach, beyond the stick's
+    far end. Told where it goes, the pick takes a grasp with which the arm reaches that place, or says no_grasp when
+    no grasp does."""
+    cell, mp = planner
+    sc = scene(cell)
+    arm, q0 = "left_arm", cell.arms["left_arm"].home
+    near = mp.plan_pick(arm, "stick", sc, q0, toward=[at([-0.15, 0.15, 0.015], 0.5)])
+    assert near.ok
+    place = at([0.17, 0.0, 0.015], 0.0)  # the stick 0.72 m from the left base: only grasps near its left end reach
+    kin = mp.kin[arm]
+    reach = lambda T_tool_mesh: kin.ik(place @ np.linalg.inv(T_tool_mesh), q0, n_seeds=4, accept=lambda q: True).q
+    plain = mp.plan_pick(arm, "stick", sc, q0)
+    toward = mp.plan_pick(arm, "stick", sc, q0, toward=[place])
+    assert plain.ok and toward.ok
+    assert reach(toward.T_tool_mesh) is not None
+    assert reach(plain.T_tool_mesh) is None  # the centre grasp does not reach it: the place made the difference
+    assert mp.plan_pick(arm, "stick", sc, q0, toward=[at([1.6, 0.0, 0.015], 0.0)]).reason == "no_grasp"

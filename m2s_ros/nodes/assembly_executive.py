@@ -358,8 +358,10 @@ class RosCellPort:
         errors: list[tuple[str, str]] = []
         for arm in arms:
             try:
-                pick = self._json("/motion_planner/plan_pick", {"arm": arm, "part": body.id, "register": False},
-                                  timeout=60.0)
+                # a grasp with which this arm also reaches a place of the part
+                toward = [pose_to_json(t) for t in targets[:16]]
+                pick = self._json("/motion_planner/plan_pick", {"arm": arm, "part": body.id, "register": False,
+                                                                "toward": toward}, timeout=60.0)
             except JsonServiceError as e:
                 errors.append((e.code, f"{arm}: {e.code}: {e.message}"))
                 continue

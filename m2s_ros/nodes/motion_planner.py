@@ -226,8 +226,9 @@ class MotionPlannerNode(M2SNode):
         arm, part = req["arm"], req["part"]
         self._check_arm(arm)
         with self.lock:
+            toward = [check_pose(t, f"toward[{k}]", self.workspace) for k, t in enumerate(req.get("toward", []))]
             plan = self.planner.plan_pick(arm, part, self._scene(arm, req.get("other_arm", "motion")),
-                                          self._q_start(arm, req))
+                                          self._q_start(arm, req), toward=toward or None)
             if not plan.ok:
                 raise JsonServiceError(plan.reason, plan.message)
             self.grasped[(arm, part)] = Holding(part, plan.T_tool_mesh, plan.width)

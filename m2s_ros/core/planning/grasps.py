@@ -34,6 +34,7 @@ class GraspSettings:
     table_clearance: float = 0.004  # m, tool point (closed fingertips) above the table
     stick_offsets: tuple[float, ...] = (0.0, 0.25, -0.25, 0.45, -0.45)  # fractions of the half length
     board_offsets: tuple[float, ...] = (0.0, 0.35, -0.35)
+    short_edge: float = 0.20  # m, a top edge shorter than this is taken above the board's centroid only
     # rad: edge approaches also turned about the edge (from above at an angle: a flat board's edge that overhangs a
     # support). Off by default: in this cell such grasps are out of reach (see the issue notes).
     edge_tilts: tuple[float, ...] = (0.0,)
@@ -182,8 +183,13 @@ def grasp_candidates(points_world: np.ndarray, s: GraspSettings = GraspSettings(
                             if a @ Z > 0.3:  # would come from below
                                 continue
                             y = _rotate(thin, along, tsign * tilt)
-                            for k, off in enumerate(s.board_offsets):
-                                p = centre + d * (edge - s.edge_depth) + along * off * ext[other] / 2
+                            # a short top edge (a board standing on its end, the backrest) is taken above its
+                            # centroid only: held off it, the board swung 7 deg in the fingers
+                            short = ext[other] < s.short_edge
+                            offsets = (0.0,) if short else s.board_offsets
+                            mid = float((centroid - centre) @ along) if short else 0.0
+                            for k, off in enumerate(offsets):
+                                p = centre + d * (edge - s.edge_depth) + along * (off * ext[other] / 2 + mid)
                                 prior = 0.8 - 0.1 * k + 0.15 * float(-a @ Z) - 0.1 * (tilt > 0)
                                 for flip in (1.0, -1.0):
                                     out.append(Grasp(_frame(a, flip * y, p), width / max(np.cos(tilt), 0.5),

@@ -372,8 +372,11 @@ class MotionPlanner:
         if arm not in self.kin:
             raise _Fail("unknown_arm", f"unknown arm {arm!r} (have {sorted(self.kin)})")
 
-    def rank_grasps(self, arm: str, part_id: str, scene: PlanningScene, q_start: np.ndarray) -> list[tuple[float, Grasp, np.ndarray]]:
-        """Feasible grasps (IK, collision-free at grasp and pre-grasp), best first: reachability and clearance."""
+    def rank_grasps(self, arm: str, part_id: str, scene: PlanningScene, q_start: np.ndarray,
+                    toward: Sequence[np.ndarray] | None = None) -> list[tuple[float, Grasp, np.ndarray]]:
+        """Feasible grasps (IK, collision-free at grasp and pre-grasp), best first: reachability and clearance.
+        With `toward` (where the part goes next, T_world_mesh each), only grasps with which the arm reaches one of
+        those places: a frame taken by its far bar could not be set down on the chair."""
         sp = scene.parts[part_id]
         group = [scene.parts[p] for p in scene.group(part_id)]
         pts = np.vstack([sp.world_points() for sp in group])
@@ -391,6 +394,8 @@ class MotionPlanner:
                 q_g = self._ik(arm, g.T_world_tool, q_pre, checker, n_seeds=min(self.ik_seeds, 4))
             except _Fail:
                 continue
+            if toward is not None and not self._reaches(arm, g.T_tool_mesh(sp.T_world_mesh), toward, q_g):
+                continue
             clearance = checker.min_distance(q_g, "body:") if hasattr(checker, "min_distance") else 0.05
             # Reachability: near the current configuration; clearance: far from everything but the target.
             score = g.prior - 0.1 * float(np.linalg.norm(q_pre - q_start)) + 2.0 * min(clearance, 0.05)
@@ -399,14 +404,22 @@ class MotionPlanner:
         ranked.sort(key=lambda r: -r[0])
         return ranked
 
-    def plan_pick(self, arm: str, part_id: str, scene: PlanningScene, q_start: Sequence[float]) -> PickPlan:
+    def _reaches(self, arm: str, T_tool_mesh: np.ndarray, places: Sequence[np.ndarray], q_ref: np.ndarray) -> bool:
+        """The arm has an IK solution (joint limits only) holding the part at one of `places`."""
+        for T in places:
+            if self.kin[arm].ik(T @ invert(T_tool_mesh), q_ref, n_seeds=4, seed=0, accept=lambda q: True).q is not None:
+                return True
+        return False
+
+    def plan_pick(self, arm: str, part_id: str, scene: PlanningScene, q_start: Sequence[float],
+                  toward: Sequence[np.ndarray] | None = None) -> PickPlan:
         t0 = time.perf_counter()
         try:
             self._arm(arm)
             if part_id not in scene.parts:
                 raise _Fail("unknown_part", f"no part {part_id!r} in the scene")
             q0 = np.asarray(q_start, float)
-            ranked = self.rank_grasps(arm, part_id, scene, q0)
+            ranked = self.rank_grasps(arm, part_id, scene, q0, toward)
             if not ranked:
                 raise _Fail("no_grasp", f"no reachable, collision-free grasp of {part_id}")
             gs = self.grasp_settings
