@@ -301,6 +301,12 @@ def test_the_chair_is_built_on_its_side_and_no_rack_board_hides_another(cell, it
     assert assembled[:, 2].min() > -1e-6  # the whole chair on its side stands on the table
     back = pts["p3"]
     assert np.ptp(back[:, 2]) == pytest.approx(box_shape(np.asarray(meshes["p3"].vertices))[2][0], abs=0.005)
+    from m2s_ros.core.mesh import sample_surface
+
+    # on its short end, it is taken above its centroid only (held off it, it swung 7 deg in the fingers)
+    surf = transform_points(lay["p3"], sample_surface(meshes["p3"], 2000, seed=0)[0])
+    gs = grasp_candidates(surf)
+    assert gs and all(np.linalg.norm(g.T_world_tool[:2, 3] - surf.mean(0)[:2]) < 0.003 for g in gs)
     slots = rack_slots(cell)
     racked = {}
     for p in meshes:
