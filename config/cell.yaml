@@ -132,6 +132,7 @@ motion_planner:
       max_joint_jump: 0.2                 # rad, largest joint step allowed on a straight tool motion
       free_padding: 0.02                  # m kept from parts and the other arm on free motions (else planned without)
       preplace_distance: 0.08             # m before the target, against the insertion direction
+      beside_bias: 0.003                  # m a part that goes in beside its mates (1 mm apart by design) is aimed wide of them
       insert_speed: 0.0                   # m/s peak tool speed cap of insertions (0: none); set it (e.g. 0.03) with the executive's guarded_insertion
       max_grasp_candidates: 4            # feasible grasps ranked (IK + collision-free at grasp and pre-grasp)
       max_grasp_attempts: 24             # candidates tried at most (bounds the time to say no_grasp)

@@ -256,9 +256,13 @@ def test_the_pre_place_pose_clears_mates_the_part_goes_in_beside(planner):
     assert res.ok, (res.reason, res.message)
     bottom = transform_points(mp.kin["left_arm"].fk(res.carry.q[-1]) @ held.T_tool_mesh, stick)[:, 2].min()
     assert bottom >= 0.15 + CLEAR_MARGIN - 0.003 and res.stats["preplace"] > mp.preplace
+    # it is aimed a little wide of them (1 mm apart by design; the world's capture range takes it in)
+    end = mp.kin["left_arm"].fk(res.insert.q[-1]) @ held.T_tool_mesh
+    d = end[:3, 3] - target[:3, 3]
+    assert np.linalg.norm(d) == pytest.approx(mp.beside_bias, abs=1e-3) and d[0] < -0.002
     away = mp.plan_place("left_arm", held, at([-0.2, -0.25, 0.4], np.pi / 2), sc, pick.q_end, mating=["base"],
                          insertion_dir=(0, 0, -1))
-    assert away.ok and "preplace" not in away.stats
+    assert away.ok and "preplace" not in away.stats and "beside_bias" not in away.stats
 
 
 def test_a_pick_toward_a_place_takes_a_grasp_that_reaches_it(planner):

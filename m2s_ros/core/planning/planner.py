@@ -167,6 +167,8 @@ class MotionPlanner:
         self.cart_step = float(params.get("cartesian_step", 0.005))
         self.max_joint_jump = float(params.get("max_joint_jump", 0.2))
         self.preplace = float(params.get("preplace_distance", 0.08))
+        # m: a part that goes in beside its mates is aimed this far wide of them (0: at its target)
+        self.beside_bias = float(params.get("beside_bias", 0.003))
         # tool speed cap on insertions (m/s, 0: none): slow enough for a guarded insertion to stop on contact
         self.insert_speed = float(params.get("insert_speed", 0.0))
         self.max_grasps = int(params.get("max_grasp_candidates", 4))
@@ -482,15 +484,28 @@ class MotionPlanner:
         box's upper slat 8 cm above its target still overlaps the end panels' edges (1 mm apart by design), and the
         free carry into that pose pressed on them (300 N) when the grasp or the scene was 1-3 mm off. Falls back to
         `preplace_distance` when the farther pose cannot be planned."""
+        away = None
         if backoff is None:
             clear = self._clear_of_mates(held, T_world_mesh_target, scene, mating, insertion_dir)
+            away = self._towards_mates(held, T_world_mesh_target, scene, mating) if clear > 0 else None
+            if away is not None and self.beside_bias > 0:
+                # a part that goes in beside its mates, 1 mm from them by design, is aimed a little wide of them: a
+                # box slat 1 mm inward landed on both end panels' edges (7 of 10 layouts); the world's capture range
+                # takes it in from there
+                T_world_mesh_target = T_world_mesh_target.copy()
+                T_world_mesh_target[:3, 3] -= self.beside_bias * away
             if clear > self.preplace:
                 plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir,
                                          None, pre=clear)
                 if plan.ok:
                     plan.stats["preplace"] = round(clear, 4)
+                    if away is not None and self.beside_bias > 0:
+                        plan.stats["beside_bias"] = self.beside_bias
                     return plan
-        return self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+        plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+        if plan.ok and away is not None and self.beside_bias > 0:
+            plan.stats["beside_bias"] = self.beside_bias
+        return plan
 
     def _clear_of_mates(self, held: Holding, T_world_mesh_target: np.ndarray, scene: PlanningScene,
                         mating: Sequence[str], insertion_dir: Sequence[float]) -> float:
