@@ -226,7 +226,14 @@ class MotionPlannerNode(M2SNode):
         arm, part = req["arm"], req["part"]
         self._check_arm(arm)
         with self.lock:
-            toward = [check_pose(t, f"toward[{k}]", self.workspace) for k, t in enumerate(req.get("toward", []))]
+            toward = []
+            for k, t in enumerate(req.get("toward", [])):
+                T = check_pose(t, f"toward[{k}]")  # malformed: a clear error
+                try:  # a place outside the workspace is one no plan_place would take: not a hint
+                    self.workspace.check_point(T[:3, 3], f"toward[{k}].position")
+                    toward.append(T)
+                except InvalidInput:
+                    continue
             plan = self.planner.plan_pick(arm, part, self._scene(arm, req.get("other_arm", "motion")),
                                           self._q_start(arm, req), toward=toward or None)
             if not plan.ok:
