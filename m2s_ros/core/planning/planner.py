@@ -381,9 +381,9 @@ class MotionPlanner:
         those places: a frame taken by its far bar could not be set down on the chair."""
         sp = scene.parts[part_id]
         group = [scene.parts[p] for p in scene.group(part_id)]
-        pts = np.vstack([sp.world_points() for sp in group])
-        pieces = [transform_points(sp.T_world_mesh, v) for sp in group if sp.points is None
-                  for v in sp.body().vertex_sets()]
+        pts = np.vstack([member.world_points() for member in group])
+        pieces = [transform_points(member.T_world_mesh, v) for member in group if member.points is None
+                  for v in member.body().vertex_sets()]
         cands = grasp_candidates(pts, self.grasp_settings, table_z=0.0, pieces=pieces or None)
         checker = self._checker(arm, scene)
         ranked = []
@@ -484,7 +484,7 @@ class MotionPlanner:
         box's upper slat 8 cm above its target still overlaps the end panels' edges (1 mm apart by design), and the
         free carry into that pose pressed on them (300 N) when the grasp or the scene was 1-3 mm off. Falls back to
         `preplace_distance` when the farther pose cannot be planned."""
-        away = None
+        away, clear = None, 0.0
         if backoff is None:
             clear = self._clear_of_mates(held, T_world_mesh_target, scene, mating, insertion_dir)
             away = self._towards_mates(held, T_world_mesh_target, scene, mating) if clear > 0 else None
@@ -494,15 +494,14 @@ class MotionPlanner:
                 # takes it in from there
                 T_world_mesh_target = T_world_mesh_target.copy()
                 T_world_mesh_target[:3, 3] -= self.beside_bias * away
-            if clear > self.preplace:
-                plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir,
-                                         None, pre=clear)
-                if plan.ok:
-                    plan.stats["preplace"] = round(clear, 4)
-                    if away is not None and self.beside_bias > 0:
-                        plan.stats["beside_bias"] = self.beside_bias
-                    return plan
-        plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
+        plan = None
+        if backoff is None and clear > self.preplace:
+            plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir,
+                                     None, pre=clear)
+            if plan.ok:
+                plan.stats["preplace"] = round(clear, 4)
+        if plan is None or not plan.ok:
+            plan = self._place_along(arm, held, T_world_mesh_target, scene, q_start, mating, insertion_dir, backoff)
         if plan.ok and away is not None and self.beside_bias > 0:
             plan.stats["beside_bias"] = self.beside_bias
         return plan
